@@ -1,0 +1,1 @@
+"""Benchmarks, each runnable as ``python -m benchmarks.NAME ... --json`` (one JSON line)."""

@@ -1,0 +1,40 @@
+"""Shared benchmark plumbing: host-device setup before JAX starts, timing, machine facts."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+
+
+def force_host_devices(n: int | None) -> None:
+    """Ask XLA for ``n`` host devices (default: one per core). Must run before JAX is imported."""
+    if n is None:
+        n = os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def median_time(fn, repeats: int) -> tuple[float, list[float]]:
+    """Median wall time of ``fn()`` over ``repeats`` calls (after the caller's warm-up)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def machine() -> dict:
+    import jax
+
+    return {
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }

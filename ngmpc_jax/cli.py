@@ -1,0 +1,139 @@
+"""The ``ngmpc`` command: argparse -> config -> library call -> files. No maths here.
+
+Every error a user can cause (a bad config field, a missing file, a bad flag)
+is printed as one line on stderr and exits with code 2, with nothing
+half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own convention too)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="TOML config file (see configs/paper.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value (VALUE in TOML syntax); repeatable")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ngmpc", description="Tune, simulate and export NG-CMPC for pneumatic positioning.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("design", help="print the DMPC / observer design and its stability")
+    _add_common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("simulate", help="run the step experiments of the config")
+    _add_common(p)
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc"])
+    p.add_argument("--distance", dest="distances", action="append", type=float, metavar="MM",
+                   help="step distance in mm (repeatable; default: experiment.distances_mm)")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    p.add_argument("--trajectory", action="store_true", help="include y_mm and u_pwm arrays in the JSON")
+    p.add_argument("--out", metavar="DIR", help="write trajectories.csv, metrics.json and step_response.png")
+    return parser
+
+
+def _cmd_design(args, cfg) -> None:
+    from .experiment import design_summary
+
+    s = design_summary(cfg)
+    if args.json:
+        print(json.dumps(s))
+        return
+    fmt = lambda v: ", ".join(f"{x:.6g}" for x in v)  # noqa: E731
+    print(f"config: {cfg.source}")
+    print(f"augmented eigenvalues (eq. 9): {s['eigenvalues']}")
+    print(f"L(0) = [{fmt(s['L0'])}]   (alpha = {cfg.mpc.alpha:g}, N = {cfg.mpc.N})")
+    print(f"K_mpc = [{fmt(s['K_mpc'])}]   (eq. 24, Np = {cfg.mpc.Np}, R = {cfg.mpc.R:g})")
+    print(f"K_obs = [{fmt(s['K_obs'])}]   (poles {list(cfg.observer.poles)})")
+    print(f"k_nl(e_max) = {s['k_nl_at_e_max']:.4f}   (k = {cfg.nonlinear_gain.k:g}, e_max = {cfg.nonlinear_gain.e_max:g} mm)")
+    print(f"k_nl stability bound = {s['knl_stability_bound']}   (constant k_nl on the error gain; paper: 2.96)")
+    print(f"closed-loop spectral radius: {s['closed_loop_spectral_radius']:.6f} at k_nl = 1, "
+          f"{s['closed_loop_spectral_radius_at_k_nl_max']:.6f} at k_nl(e_max)")
+
+
+def _fmt_metric(v, unit: str) -> str:
+    return "never" if v is None else f"{v:.3f} {unit}"
+
+
+def _trajectories_csv(out: dict, Ts: float) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["distance_mm", "k", "time_s", "r_mm", "y_mm", "u_pwm"])
+    for row in out["results"]:
+        for k, (y, u) in enumerate(zip(row["y_mm"], row["u_pwm"])):
+            w.writerow([f"{row['distance_mm']:g}", k, f"{k * Ts:.6g}", f"{row['distance_mm']:g}", repr(y), repr(u)])
+    return buf.getvalue()
+
+
+def _cmd_simulate(args, cfg) -> None:
+    from .experiment import simulate
+
+    want_traj = args.trajectory or args.out is not None
+    out = simulate(cfg, controller=args.controller, distances_mm=args.distances, trajectories=want_traj)
+    if args.out:
+        from .io import atomic_dir, write_json
+        from .plotting import plot_step_responses
+
+        with atomic_dir(args.out) as tmp:
+            (tmp / "trajectories.csv").write_text(_trajectories_csv(out, cfg.plant.Ts))
+            metrics = {"controller": out["controller"], "config": cfg.source,
+                       "results": [{k: v for k, v in r.items() if k not in ("y_mm", "u_pwm")} for r in out["results"]]}
+            write_json(tmp / "metrics.json", metrics)
+            plot_step_responses(tmp / "step_response.png", cfg.plant.Ts, out["results"],
+                                f"{out['controller'].upper()} step responses ({Path(cfg.source).name})")
+    if args.json:
+        if not args.trajectory:
+            for r in out["results"]:
+                r.pop("y_mm", None)
+                r.pop("u_pwm", None)
+        print(json.dumps(out, allow_nan=False))
+        return
+    print(f"{out['controller'].upper()} on {cfg.source}:")
+    print(f"{'distance':>10} {'rise':>10} {'settling':>10} {'overshoot':>10} {'e_ss':>12} {'max|u|':>8}")
+    for r in out["results"]:
+        print(f"{r['distance_mm']:>7g} mm {_fmt_metric(r['rise_time_s'], 's'):>10} "
+              f"{_fmt_metric(r['settling_time_s'], 's'):>10} {r['overshoot_pct']:>8.3f} % "
+              f"{r['steady_state_error_mm']:>9.2e} mm {r['max_abs_u_pwm']:>8.1f}")
+    if args.out:
+        print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
+
+
+_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    from .config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        _COMMANDS[args.command](args, cfg)
+    except ConfigError as exc:
+        print(f"ngmpc {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"ngmpc {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

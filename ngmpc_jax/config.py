@@ -1,0 +1,439 @@
+"""Configuration: one TOML parser, one place for units, defaults and validation.
+
+A config file has the sections of the paper's Table 1
+(``shared/reference/paper-table1-parameters.toml``)::
+
+    [plant]            Ap (n x n), Bp (n), Cp (n), Ts [s], supply_pressure_MPa, stroke_mm
+    [mpc]              Np, N, alpha, R, u_min, u_max [PWM counts], n_constrained,
+                       du_min, du_max [PWM counts per sample, optional], qp_iterations
+    [observer]         poles (n + 1 real numbers inside the unit disk)
+    [nonlinear_gain]   k, e_max [mm]
+    [experiment]       distances_mm, duration_s, settling_band, dtype
+
+Units everywhere: position y in mm, valve command u in 8-bit PWM counts
+(+255 extends through valve 1, -255 retracts through valve 2), time in s.
+
+Every value is validated here and nowhere else. A bad value raises
+:class:`ConfigError` whose message names the field as ``section.key`` and the
+allowed range, e.g. ``mpc.R must be > 0, got -1``; the CLI prints that one line
+and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ConfigError",
+    "PlantConfig",
+    "MPCConfig",
+    "ObserverConfig",
+    "NonlinearGainConfig",
+    "ExperimentConfig",
+    "Config",
+    "load_config",
+    "parse_config",
+    "apply_overrides",
+    "config_to_dict",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, malformed or out of range.
+
+    The message is one line that names the field (``section.key``).
+    """
+
+
+# --------------------------------------------------------------------------
+# Typed, frozen configuration objects. Matrices are stored as tuples so the
+# objects are hashable (they are used as static arguments of jitted functions).
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantConfig:
+    Ap: tuple[tuple[float, ...], ...]
+    Bp: tuple[float, ...]
+    Cp: tuple[float, ...]
+    Ts: float = 0.01
+    supply_pressure_MPa: float = 0.6
+    stroke_mm: float = 200.0
+
+    @property
+    def n(self) -> int:
+        return len(self.Ap)
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    Np: int = 20
+    N: int = 3
+    alpha: float = 0.1
+    R: float = 0.1
+    u_min: float = -255.0
+    u_max: float = 255.0
+    n_constrained: int = 1
+    du_min: float | None = None
+    du_max: float | None = None
+    qp_iterations: int = 0  # 0: automatic (enough for exact termination)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObserverConfig:
+    poles: tuple[float, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class NonlinearGainConfig:
+    k: float = 12.0
+    e_max: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    distances_mm: tuple[float, ...] = (50.0, 100.0, 150.0)
+    duration_s: float = 20.0
+    settling_band: float = 0.02
+    dtype: str = "float64"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    plant: PlantConfig
+    mpc: MPCConfig
+    observer: ObserverConfig
+    nonlinear_gain: NonlinearGainConfig
+    experiment: ExperimentConfig
+    source: str = "<dict>"
+
+    @property
+    def steps(self) -> int:
+        """Number of samples in one experiment, round(duration_s / Ts)."""
+        return int(round(self.experiment.duration_s / self.plant.Ts))
+
+
+_SECTIONS: dict[str, type] = {
+    "plant": PlantConfig,
+    "mpc": MPCConfig,
+    "observer": ObserverConfig,
+    "nonlinear_gain": NonlinearGainConfig,
+    "experiment": ExperimentConfig,
+}
+# Sections later issues add; accepted and kept verbatim so a config written for a
+# newer feature still loads for the commands that do not use it.
+_PASSTHROUGH_SECTIONS = frozenset()
+
+
+# --------------------------------------------------------------------------
+# Scalar and array checks. Each takes the field name for the message.
+# --------------------------------------------------------------------------
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, str):
+        return repr(v)
+    if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
+        return str(int(v)) if not math.isnan(v) else "nan"
+    return str(v)
+
+
+def _number(field: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{field} must be a number, got {_fmt(v)}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ConfigError(f"{field} must be finite, got {v}")
+    return v
+
+
+def _integer(field: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{field} must be an integer, got {_fmt(v)}")
+    if isinstance(v, float) and (not math.isfinite(v) or not v.is_integer()):
+        raise ConfigError(f"{field} must be an integer, got {_fmt(v)}")
+    return int(v)
+
+
+def _vector(field: str, v: Any, length: int | None = None) -> tuple[float, ...]:
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        v = [v]
+    if not isinstance(v, list):
+        raise ConfigError(f"{field} must be a list of numbers, got {_fmt(v)}")
+    # Accept a column written as [[a], [b], ...].
+    if v and all(isinstance(row, list) and len(row) == 1 for row in v):
+        v = [row[0] for row in v]
+    out = tuple(_number(f"{field}[{i}]", x) for i, x in enumerate(v))
+    if length is not None and len(out) != length:
+        raise ConfigError(f"{field} must have {length} entries, got {len(out)}")
+    return out
+
+
+def _matrix(field: str, v: Any) -> tuple[tuple[float, ...], ...]:
+    if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+        raise ConfigError(f"{field} must be a non-empty list of rows, got {_fmt(v)}")
+    rows = tuple(_vector(f"{field}[{i}]", r) for i, r in enumerate(v))
+    n = len(rows)
+    for i, r in enumerate(rows):
+        if len(r) != n:
+            raise ConfigError(f"{field} must be square ({n} x {n}), row {i} has {len(r)} entries")
+    return rows
+
+
+def _check(cond: bool, field: str, rule: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{field} must be {rule}, got {_fmt(value)}")
+
+
+# --------------------------------------------------------------------------
+# Parsing
+# --------------------------------------------------------------------------
+
+
+def _section(raw: dict, name: str, required: bool = True) -> dict:
+    sec = raw.get(name)
+    if sec is None:
+        if required:
+            raise ConfigError(f"{name}: section [{name}] is missing")
+        return {}
+    if not isinstance(sec, dict):
+        raise ConfigError(f"{name} must be a table [{name}], got {_fmt(sec)}")
+    cls = _SECTIONS[name]
+    known = {f.name for f in dataclasses.fields(cls)}
+    for key in sec:
+        if key not in known:
+            raise ConfigError(
+                f"{name}.{key} is not a known key (known: {', '.join(sorted(known))})"
+            )
+    return sec
+
+
+def _require(sec: dict, section: str, key: str) -> Any:
+    if key not in sec:
+        raise ConfigError(f"{section}.{key} is missing")
+    return sec[key]
+
+
+def _parse_plant(raw: dict) -> PlantConfig:
+    s = _section(raw, "plant")
+    Ap = _matrix("plant.Ap", _require(s, "plant", "Ap"))
+    n = len(Ap)
+    Bp = _vector("plant.Bp", _require(s, "plant", "Bp"))
+    if len(Bp) != n:
+        raise ConfigError(f"plant.Bp must have {n} entries to match plant.Ap ({n} x {n}), got {len(Bp)}")
+    Cp = _vector("plant.Cp", _require(s, "plant", "Cp"))
+    if len(Cp) != n:
+        raise ConfigError(f"plant.Cp must have {n} entries to match plant.Ap ({n} x {n}), got {len(Cp)}")
+    Ts = _number("plant.Ts", s.get("Ts", 0.01))
+    _check(Ts > 0, "plant.Ts", "> 0 s", Ts)
+    p = _number("plant.supply_pressure_MPa", s.get("supply_pressure_MPa", 0.6))
+    _check(p > 0, "plant.supply_pressure_MPa", "> 0", p)
+    stroke = _number("plant.stroke_mm", s.get("stroke_mm", 200.0))
+    _check(stroke > 0, "plant.stroke_mm", "> 0 mm", stroke)
+    plant = PlantConfig(Ap=Ap, Bp=Bp, Cp=Cp, Ts=Ts, supply_pressure_MPa=p, stroke_mm=stroke)
+    _check_model(plant)
+    return plant
+
+
+def _check_model(plant: PlantConfig) -> None:
+    """Rank tests of the plant and of the augmented model (eqs. 4-9)."""
+    # Imported here: model.py depends on nothing in this module.
+    from . import model
+
+    Ap, Bp, Cp = (np.asarray(x, dtype=float) for x in (plant.Ap, plant.Bp, plant.Cp))
+    A, B, C = model.augment_np(Ap, Bp.reshape(-1, 1), Cp.reshape(1, -1))
+    if not model.is_observable_np(A, C):
+        raise ConfigError(
+            "plant: the augmented model (eq. 9) is not observable from y, "
+            "so no observer can be placed; check plant.Ap and plant.Cp"
+        )
+    if not model.is_controllable_np(A, B):
+        raise ConfigError(
+            "plant: the augmented model (eq. 9) is not controllable from du; "
+            "check plant.Ap and plant.Bp (a zero at z = 1 cancels the integrator)"
+        )
+
+
+def _parse_mpc(raw: dict) -> MPCConfig:
+    s = _section(raw, "mpc")
+    d = MPCConfig()
+    Np = _integer("mpc.Np", s.get("Np", d.Np))
+    _check(Np >= 1, "mpc.Np", ">= 1", Np)
+    N = _integer("mpc.N", s.get("N", d.N))
+    _check(N >= 1, "mpc.N", ">= 1", N)
+    _check(Np >= N, "mpc.Np", f">= mpc.N ({N})", Np)
+    alpha = _number("mpc.alpha", s.get("alpha", d.alpha))
+    _check(0.0 <= alpha < 1.0, "mpc.alpha", "in [0, 1)", alpha)
+    R = _number("mpc.R", s.get("R", d.R))
+    _check(R > 0, "mpc.R", "> 0", R)
+    u_min = _number("mpc.u_min", s.get("u_min", d.u_min))
+    u_max = _number("mpc.u_max", s.get("u_max", d.u_max))
+    _check(u_min < u_max, "mpc.u_min", f"< mpc.u_max ({_fmt(u_max)})", u_min)
+    _check(u_min <= 0.0 <= u_max, "mpc.u_min", "<= 0 <= mpc.u_max (u = 0 holds the rod)", u_min)
+    m = _integer("mpc.n_constrained", s.get("n_constrained", d.n_constrained))
+    _check(m >= 1, "mpc.n_constrained", ">= 1", m)
+    _check(m <= Np, "mpc.n_constrained", f"<= mpc.Np ({Np}), the prediction horizon", m)
+    du_min = s.get("du_min")
+    du_max = s.get("du_max")
+    du_min = None if du_min is None else _number("mpc.du_min", du_min)
+    du_max = None if du_max is None else _number("mpc.du_max", du_max)
+    if du_min is not None and du_max is not None:
+        _check(du_min < du_max, "mpc.du_min", f"< mpc.du_max ({_fmt(du_max)})", du_min)
+    if du_min is not None:
+        _check(du_min < 0, "mpc.du_min", "< 0 (du = 0 must be allowed)", du_min)
+    if du_max is not None:
+        _check(du_max > 0, "mpc.du_max", "> 0 (du = 0 must be allowed)", du_max)
+    it = _integer("mpc.qp_iterations", s.get("qp_iterations", d.qp_iterations))
+    _check(0 <= it <= 1000, "mpc.qp_iterations", "in [0, 1000] (0: automatic)", it)
+    return MPCConfig(Np=Np, N=N, alpha=alpha, R=R, u_min=u_min, u_max=u_max,
+                     n_constrained=m, du_min=du_min, du_max=du_max, qp_iterations=it)
+
+
+def _parse_observer(raw: dict, n_aug: int) -> ObserverConfig:
+    s = _section(raw, "observer")
+    poles = _vector("observer.poles", _require(s, "observer", "poles"))
+    if len(poles) != n_aug:
+        raise ConfigError(
+            f"observer.poles must have one pole per augmented state ({n_aug}), got {len(poles)}"
+        )
+    for i, p in enumerate(poles):
+        _check(abs(p) < 1.0, f"observer.poles[{i}]", "inside the open unit disk (|p| < 1)", p)
+    if len(set(poles)) != len(poles):
+        raise ConfigError("observer.poles must be distinct (repeated poles make placement ill-conditioned)")
+    return ObserverConfig(poles=poles)
+
+
+def _parse_gain(raw: dict) -> NonlinearGainConfig:
+    s = _section(raw, "nonlinear_gain")
+    d = NonlinearGainConfig()
+    k = _number("nonlinear_gain.k", s.get("k", d.k))
+    _check(k >= 0, "nonlinear_gain.k", ">= 0 (k = 0 is CMPC)", k)
+    e_max = _number("nonlinear_gain.e_max", s.get("e_max", d.e_max))
+    _check(e_max > 0, "nonlinear_gain.e_max", "> 0 mm", e_max)
+    _check(k * e_max <= 50.0, "nonlinear_gain.k", f"<= 50 / e_max ({_fmt(50.0 / e_max)}) so cosh(k e_max) stays finite", k)
+    return NonlinearGainConfig(k=k, e_max=e_max)
+
+
+def _parse_experiment(raw: dict, stroke_mm: float, Ts: float) -> ExperimentConfig:
+    s = _section(raw, "experiment")
+    d = ExperimentConfig()
+    dist = _vector("experiment.distances_mm", s.get("distances_mm", list(d.distances_mm)))
+    if not dist:
+        raise ConfigError("experiment.distances_mm must not be empty")
+    for i, x in enumerate(dist):
+        _check(0.0 < x <= stroke_mm, f"experiment.distances_mm[{i}]", f"in (0, {_fmt(stroke_mm)}] mm (the stroke)", x)
+    dur = _number("experiment.duration_s", s.get("duration_s", d.duration_s))
+    _check(dur > 0, "experiment.duration_s", "> 0 s", dur)
+    _check(dur / Ts >= 2, "experiment.duration_s", f">= 2 samples ({_fmt(2 * Ts)} s)", dur)
+    _check(dur / Ts <= 10_000_000, "experiment.duration_s", f"<= 1e7 samples ({_fmt(1e7 * Ts)} s)", dur)
+    band = _number("experiment.settling_band", s.get("settling_band", d.settling_band))
+    _check(0 < band < 1, "experiment.settling_band", "in (0, 1)", band)
+    dtype = s.get("dtype", d.dtype)
+    _check(dtype in ("float32", "float64"), "experiment.dtype", "'float32' or 'float64'", dtype)
+    return ExperimentConfig(distances_mm=dist, duration_s=dur, settling_band=band, dtype=dtype)
+
+
+def parse_config(raw: dict, source: str = "<dict>") -> Config:
+    """Validate a raw TOML dictionary into a :class:`Config`."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: the top level must be a table")
+    for name in raw:
+        if name not in _SECTIONS and name not in _PASSTHROUGH_SECTIONS:
+            raise ConfigError(
+                f"{name}: unknown section [{name}] (known: {', '.join(_SECTIONS)})"
+            )
+    plant = _parse_plant(raw)
+    mpc = _parse_mpc(raw)
+    observer = _parse_observer(raw, plant.n + 1)
+    gain = _parse_gain(raw)
+    exp = _parse_experiment(raw, plant.stroke_mm, plant.Ts)
+    cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
+                 experiment=exp, source=source)
+    if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
+        _check_rate_feasible(cfg)
+    return cfg
+
+
+def _check_rate_feasible(cfg: Config) -> None:
+    """Amplitude and rate limits must be jointly feasible from every reachable u(k-1).
+
+    From any u(k-1) in [u_min, u_max], du = 0 keeps u in range, so the only way
+    the two sets of limits contradict each other is a rate limit that is not
+    representable by the Laguerre parametrisation over the constrained samples.
+    With a one-sided rate window containing 0 the problem always has eta = 0 as
+    a feasible point; what remains to reject is a rate window narrower than one
+    PWM count, which the 8-bit valve cannot realise.
+    """
+    lo = cfg.mpc.du_min if cfg.mpc.du_min is not None else -math.inf
+    hi = cfg.mpc.du_max if cfg.mpc.du_max is not None else math.inf
+    if hi - lo < 1.0:
+        raise ConfigError(
+            f"mpc.du_max - mpc.du_min must be >= 1 PWM count to be realisable, got {_fmt(hi - lo)}"
+        )
+    span = cfg.mpc.u_max - cfg.mpc.u_min
+    if -lo > span or hi > span:
+        # Not infeasible, but a rate bound wider than the amplitude range is inactive; accept.
+        pass
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Read, override (``section.key=VALUE``) and validate a TOML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    raw = apply_overrides(raw, overrides or [])
+    return parse_config(raw, source=str(path))
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Return a copy of ``raw`` with ``section.key=VALUE`` overrides (VALUE in TOML syntax)."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=VALUE")
+        lhs, rhs = item.split("=", 1)
+        parts = lhs.strip().split(".")
+        if len(parts) != 2 or not all(parts):
+            raise ConfigError(f"--set {item!r}: the field must be section.key")
+        section, key = parts
+        try:
+            value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            # A bare word is taken as a string, so --set experiment.dtype=float32 works.
+            value = rhs.strip()
+        sec = out.setdefault(section, {})
+        if not isinstance(sec, dict):
+            raise ConfigError(f"--set {item!r}: {section} is not a section")
+        sec[key] = value
+    return out
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """The config as a plain TOML-ready dictionary (optional keys left out when unset)."""
+    out: dict[str, dict] = {}
+    for name in _SECTIONS:
+        sec = dataclasses.asdict(getattr(cfg, name))
+        out[name] = {k: _plain(v) for k, v in sec.items() if v is not None}
+    return out
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v

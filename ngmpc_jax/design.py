@@ -1,0 +1,114 @@
+"""From tunable parameters to the controller's matrices: one traced, differentiable function.
+
+Parameters and settings are apart (see ``shared/STYLE.md``):
+
+* :class:`Params` is the pytree the tuner moves: ``k`` and ``e_max`` of the
+  nonlinear gain (eq. 28), the weight ``R`` (eq. 19), the Laguerre pole
+  ``alpha`` (eq. 18) and the observer ``poles`` (eq. 15, ``(n+1,)``).
+* :class:`Static` holds what fixes the program's shape: horizons ``Np`` and
+  ``N``, the number of constrained samples ``n_constrained``, the input limits
+  (PWM counts) and the QP iteration limit. It is hashable and passed as a
+  static argument to jitted entry points.
+
+:func:`make_design` computes ``Omega, Psi, K_mpc, K_obs`` and the constraint
+rows with ``jax.numpy``; nothing on this path is precomputed in NumPy, so
+``jax.grad`` reaches R, alpha and the poles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from . import dmpc, model, observer
+from .config import Config
+
+__all__ = ["Params", "Static", "Design", "make_design", "params_from_config", "static_from_config"]
+
+
+class Params(NamedTuple):
+    """Tunable parameters (a pytree of arrays). Leaves may carry a leading batch axis."""
+
+    k: object
+    e_max: object
+    R: object
+    alpha: object
+    poles: object
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """Shape-fixing controller settings (static under ``jit``)."""
+
+    Np: int = 20
+    N: int = 3
+    n_constrained: int = 1
+    u_min: float = -255.0
+    u_max: float = 255.0
+    du_min: float | None = None
+    du_max: float | None = None
+    qp_iterations: int = 0
+
+    @property
+    def has_rate_limits(self) -> bool:
+        return self.du_min is not None or self.du_max is not None
+
+
+class Design(NamedTuple):
+    """Everything the loop needs, for one parameter set.
+
+    Shapes for an ``n``-state plant, ``N`` Laguerre terms and ``m`` constrained samples:
+    ``A (n+1, n+1)``, ``B (n+1, 1)``, ``C (1, n+1)``, ``Al (N, N)``, ``L0 (N,)``,
+    ``Omega (N, N)``, ``Psi (N, n+1)``, ``K_mpc (n+1,)``, ``K_obs (n+1,)``,
+    ``K_eta = Omega^-1 Psi (N, n+1)``, ``M (m, N)`` amplitude rows,
+    ``Mdu (m, N)`` rate rows.
+    """
+
+    A: object
+    B: object
+    C: object
+    Al: object
+    L0: object
+    Omega: object
+    Psi: object
+    K_mpc: object
+    K_obs: object
+    K_eta: object
+    M: object
+    Mdu: object
+
+
+def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
+    """Design the DMPC and observer for ``plant`` (the nominal model) and ``params``."""
+    A, B, C = model.augment(plant.Ap, plant.Bp, plant.Cp)
+    Omega, Psi, Al, L0 = dmpc.omega_psi(A, B, params.alpha, params.R, static.N, static.Np)
+    K_eta = jnp.linalg.solve(Omega, Psi)
+    K_mpc = L0 @ K_eta
+    K_obs = observer.observer_gain(A, C, params.poles)
+    M = dmpc.amplitude_rows(Al, L0, static.n_constrained)
+    Mdu = dmpc.rate_rows(Al, L0, static.n_constrained)
+    return Design(A, B, C, Al, L0, Omega, Psi, K_mpc, K_obs, K_eta, M, Mdu)
+
+
+def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
+    """Table-1 parameters from a config; ``controller="cmpc"`` sets ``k = 0``."""
+    if controller not in ("ng-cmpc", "cmpc"):
+        raise ValueError(f"controller must be 'ng-cmpc' or 'cmpc', got {controller!r}")
+    k = 0.0 if controller == "cmpc" else cfg.nonlinear_gain.k
+    f = jnp.float64
+    return Params(
+        k=jnp.asarray(k, f),
+        e_max=jnp.asarray(cfg.nonlinear_gain.e_max, f),
+        R=jnp.asarray(cfg.mpc.R, f),
+        alpha=jnp.asarray(cfg.mpc.alpha, f),
+        poles=jnp.asarray(cfg.observer.poles, f),
+    )
+
+
+def static_from_config(cfg: Config) -> Static:
+    m = cfg.mpc
+    return Static(Np=m.Np, N=m.N, n_constrained=m.n_constrained, u_min=m.u_min,
+                  u_max=m.u_max, du_min=m.du_min, du_max=m.du_max,
+                  qp_iterations=m.qp_iterations)

@@ -1,0 +1,93 @@
+"""Config-level entry points: what the CLI asks of the library, as plain data.
+
+``design_summary(cfg)`` reports the design of eqs. (9)-(24) and its stability;
+``simulate(cfg, ...)`` runs the step experiments of the paper's section 5 and
+returns the metrics of :mod:`ngmpc_jax.metrics` per distance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .config import Config, ConfigError
+from .design import make_design, params_from_config, static_from_config
+from .metrics import METRIC_NAMES
+from .model import plant_from_config
+from .nonlinear_gain import k_nl_max
+from .rollout import rollout
+from .stability import closed_loop_matrix, knl_stability_bound, spectral_radius
+
+__all__ = ["design_summary", "simulate", "CONTROLLERS"]
+
+CONTROLLERS = ("ng-cmpc", "cmpc")
+
+
+def _list(x):
+    return np.asarray(x, dtype=np.float64).tolist()
+
+
+def design_summary(cfg: Config) -> dict:
+    """The design as JSON-ready data (keys of ``ngmpc design --json``)."""
+    plant = plant_from_config(cfg.plant)
+    params = params_from_config(cfg)
+    d = make_design(plant, params, static_from_config(cfg))
+    eig = np.linalg.eigvals(np.asarray(d.A))
+    knl_max = float(k_nl_max(params.k, params.e_max))
+    return {
+        "A": _list(d.A),
+        "B": _list(d.B),
+        "C": _list(d.C),
+        "eigenvalues": _eigen_list(eig),
+        "Al": _list(d.Al),
+        "L0": _list(d.L0),
+        "Omega": _list(d.Omega),
+        "Psi": _list(d.Psi),
+        "K_mpc": _list(d.K_mpc),
+        "K_obs": _list(d.K_obs),
+        "k_nl_at_e_max": knl_max,
+        "knl_stability_bound": round(knl_stability_bound(plant, d, tol=1e-4), 2),
+        "closed_loop_spectral_radius": float(spectral_radius(closed_loop_matrix(plant, d, 1.0))),
+        "closed_loop_spectral_radius_at_k_nl_max": float(spectral_radius(closed_loop_matrix(plant, d, knl_max))),
+    }
+
+
+def _eigen_list(eig) -> list:
+    """Eigenvalues sorted ascending: floats when real, ``[re, im]`` pairs otherwise."""
+    eig = sorted(eig, key=lambda v: (v.real, v.imag))
+    if all(abs(v.imag) < 1e-12 for v in eig):
+        return [float(v.real) for v in eig]
+    return [[float(v.real), float(v.imag)] for v in eig]
+
+
+def _finite_or_none(v: float):
+    v = float(v)
+    return None if math.isnan(v) else v
+
+
+def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
+             trajectories: bool = False) -> dict:
+    """Run the step experiments; JSON-ready ``{"controller", "results": [...]}``."""
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    dist = list(cfg.experiment.distances_mm if not distances_mm else distances_mm)
+    for x in dist:
+        if not (0.0 < x <= cfg.plant.stroke_mm) or not math.isfinite(x):
+            raise ConfigError(f"--distance must be in (0, {cfg.plant.stroke_mm:g}] mm (the stroke), got {x:g}")
+    plant = plant_from_config(cfg.plant)
+    res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
+                  plant, static=static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
+                  band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
+                  trajectories=trajectories)
+    results = []
+    for i, r in enumerate(dist):
+        row = {"distance_mm": float(r)}
+        for name in METRIC_NAMES:
+            row[name] = _finite_or_none(getattr(res.metrics, name)[i])
+        if trajectories:
+            row["y_mm"] = np.asarray(res.ys[i], np.float64).tolist()
+            row["u_pwm"] = np.asarray(res.us[i], np.float64).tolist()
+        results.append(row)
+    return {"controller": controller, "results": results}

@@ -1,0 +1,140 @@
+"""The closed loop of plant, observer and NG-CMPC, run by ``jax.lax.scan``, batched and jitted.
+
+One scenario is a step of ``r = distance_mm`` from rest (plant state, observer
+state and ``u(-1)`` all zero) for ``steps`` samples of ``Ts`` s. At sample k
+(see :mod:`ngmpc_jax.controller` for the controller's part):
+
+    y(k)    = Cp xp(k)                         measured, mm
+    u(k)    = controller(y(k), r)              PWM counts, applied over [k Ts, (k+1) Ts)
+    xp(k+1) = Ap xp(k) + Bp u(k)               (simulated in the incremental realisation
+                                                of :class:`ngmpc_jax.model.PlantState`)
+
+The batch is formed once, here: ``distances_mm`` has shape ``(B,)`` and each
+leaf of ``params`` is either unbatched (one parameter set for all scenarios)
+or has a leading axis of size ``B``. The design (Omega, Psi, K_mpc, K_obs) is
+computed inside the traced function in float64 from ``design_plant`` (the
+nominal model; defaults to ``plant``) and cast to the rollout ``dtype``.
+
+Metrics stream in the scan carry; ``(B, T)`` trajectories are stored only with
+``trajectories=True``.
+
+Precision: the controller (observer, law, QP, metrics) runs in the rollout
+``dtype``; the plant is always simulated in float64. The identified model's
+poles make ``1 - 1.869 + 0.9976 - 0.1284 = 0.0002``, so rounding ``Ap`` to
+float32 alone changes the plant's velocity gain by about 1e-4 relative, and
+simulating it in float32 would test a different plant (about 3e-3 mm off at
+150 mm); with a float64 plant a float32 rollout agrees with float64 to about
+1e-4 mm over 2000 samples (tested).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import metrics as _m
+from . import sharding
+from .controller import controller_init, controller_step
+from .design import Params, Static, make_design
+from .model import Plant, plant_init, plant_output, plant_step
+
+__all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched"]
+
+
+class RolloutResult(NamedTuple):
+    metrics: _m.StepMetrics      # each leaf (B,)
+    smooth: _m.SmoothMetrics     # each leaf (B,)
+    ys: object                   # (B, T) mm, or None
+    us: object                   # (B, T) PWM counts, or None
+
+
+def params_batched(params: Params) -> bool:
+    """True if ``params`` carries a leading batch axis."""
+    return jnp.ndim(params.k) == 1
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda x: jnp.asarray(x).astype(dtype), tree)
+
+
+def _plant_dtype(dtype):
+    """The plant is always simulated in float64 (see the module docstring)."""
+    del dtype
+    return jnp.dtype(jnp.float64)
+
+
+def _single(params: Params, r, plant: Plant, design_plant: Plant, *, static: Static,
+            steps: int, Ts: float, band: float, dtype, trajectories: bool):
+    design = _cast(make_design(design_plant, params, static), dtype)
+    p = _cast(params, dtype)
+    pdt = _plant_dtype(dtype)
+    pl = _cast(plant, pdt)
+    r = jnp.asarray(r, dtype)
+    n = pl.Ap.shape[0]
+    ss = _m.ss_window_samples(Ts, steps)
+
+    def body(carry, _):
+        xp, cs, mc = carry
+        y = plant_output(pl, xp).astype(dtype)
+        cs, (u, du) = controller_step(design, p, static, cs, y, r)
+        xp = plant_step(pl, xp, u.astype(pdt))
+        mc = _m.metrics_update(mc, y, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
+        return (xp, cs, mc), ((y, u) if trajectories else None)
+
+    init = (plant_init(n, pdt), controller_init(n + 1, dtype), _m.metrics_init(dtype))
+    (_, _, mc), traj = jax.lax.scan(body, init, None, length=steps)
+    exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
+    ys, us = traj if trajectories else (None, None)
+    return RolloutResult(exact, smooth, ys, us)
+
+
+def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | None = None, *,
+            static: Static, steps: int, Ts: float, band: float = 0.02,
+            dtype: str = "float64", trajectories: bool = False, devices=None) -> RolloutResult:
+    """Run ``B = len(distances_mm)`` closed-loop step responses. See the module docstring.
+
+    ``devices`` (default: all of ``jax.devices()``) share the scenario axis;
+    the numbers do not depend on how many there are.
+
+    Inputs are canonicalised to float64 arrays here, so that Python floats,
+    NumPy scalars and JAX arrays all hit the same compiled program; the
+    compiled entry point is :data:`rollout_jit`.
+    """
+    f64 = jnp.float64
+    params = Params(*(jnp.asarray(x, f64) for x in params))
+    plant = Plant(*(jnp.asarray(x, f64) for x in plant))
+    design_plant = plant if design_plant is None else Plant(*(jnp.asarray(x, f64) for x in design_plant))
+    distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
+    run = functools.partial(rollout_jit, static=static, steps=int(steps), Ts=float(Ts), band=float(band),
+                            dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories))
+    n_dev = len(jax.devices()) if devices is None else len(devices)
+    if n_dev == 1 or _is_tracer(distances_mm, params):
+        return run(params, distances_mm, plant, design_plant)
+    # Shard the scenario axis over the devices (padded to a multiple of their count).
+    B = distances_mm.shape[0]
+    n_pad = (-B) % n_dev
+    mesh = sharding.batch_mesh(devices)
+    args = sharding.pad_batch((params, distances_mm), B, n_pad)
+    args = sharding.shard_batch(args, mesh, B + n_pad)
+    out = run(args[0], args[1], plant, design_plant)
+    return jax.tree.map(lambda x: x[:B], out) if n_pad else out
+
+
+def _is_tracer(*trees) -> bool:
+    """Inside someone else's trace (grad, jit, vmap), leave placement to the caller."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories"))
+def rollout_jit(params: Params, distances_mm, plant: Plant, design_plant: Plant, *,
+                static: Static, steps: int, Ts: float, band: float,
+                dtype: str, trajectories: bool) -> RolloutResult:
+    """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
+    p_axis = 0 if params_batched(params) else None
+    fn = functools.partial(_single, plant=plant, design_plant=design_plant, static=static,
+                           steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
+                           trajectories=trajectories)
+    return jax.vmap(fn, in_axes=(p_axis, 0))(params, distances_mm)

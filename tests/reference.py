@@ -1,0 +1,78 @@
+"""Independent reference implementations in plain NumPy, written from the paper's equations.
+
+Nothing here imports ngmpc_jax: these are the yardsticks the tests hold the library to.
+"""
+
+import numpy as np
+
+
+def augment(Ap, Bp, Cp):
+    """Eq. (8) written out."""
+    n = Ap.shape[0]
+    A = np.eye(n + 1)
+    A[:n, :n] = Ap
+    A[n, :n] = (Cp @ Ap).ravel()
+    B = np.vstack([Bp.reshape(n, 1), (Cp @ Bp).reshape(1, 1)])
+    C = np.zeros((1, n + 1))
+    C[0, n] = 1.0
+    return A, B, C
+
+
+def laguerre_direct(alpha, N, length):
+    """Laguerre functions from their z-transform, by impulse response of the filters
+    Gamma_i(z) = sqrt(1 - a^2) / (1 - a z^-1) * ((z^-1 - a) / (1 - a z^-1))^(i-1),
+    i.e. independently of the state-space recursion of eq. (17)."""
+    beta = 1.0 - alpha**2
+    imp = np.zeros(length)
+    imp[0] = 1.0
+    # first filter: sqrt(beta) / (1 - a z^-1)
+    l = np.zeros(length)
+    for k in range(length):
+        l[k] = np.sqrt(beta) * imp[k] + (alpha * l[k - 1] if k else 0.0)
+    out = [l]
+    for _ in range(1, N):
+        prev = out[-1]
+        nxt = np.zeros(length)
+        for k in range(length):
+            # all-pass (z^-1 - a) / (1 - a z^-1): y[k] = a y[k-1] + x[k-1] - a x[k]
+            nxt[k] = (alpha * nxt[k - 1] if k else 0.0) + (prev[k - 1] if k else 0.0) - alpha * prev[k]
+        out.append(nxt)
+    return np.stack(out, axis=1)  # (length, N): row k is L(k)^T
+
+
+def omega_psi_direct(A, B, C, alpha, R, N, Np):
+    """Omega and Psi from eqs. (12)-(14): Y = F x + Phi dU with dU = Lstack eta, Q = C^T C."""
+    n = A.shape[0]
+    F = np.vstack([C @ np.linalg.matrix_power(A, m) for m in range(1, Np + 1)])  # (Np, n)
+    Phi = np.zeros((Np, Np))
+    for i in range(Np):
+        for j in range(i + 1):
+            Phi[i, j] = (C @ np.linalg.matrix_power(A, i - j) @ B).item()
+    Lstack = laguerre_direct(alpha, N, Np)  # (Np, N): du(k+i) = L(i)^T eta
+    G = Phi @ Lstack
+    Omega = G.T @ G + R * np.eye(N)
+    Psi = G.T @ F
+    return Omega, Psi, Lstack
+
+
+def closed_loop_numpy(Ap, Bp, Cp, K_mpc, K_obs, r, steps, k, e_max, u_min=-255.0, u_max=255.0):
+    """The loop of the core issue as a plain NumPy loop (n_constrained = 1: a clip)."""
+    A, B, C = augment(Ap, Bp, Cp)
+    n = Ap.shape[0]
+    xp = np.zeros(n)
+    xh = np.zeros(n + 1)
+    u_prev = 0.0
+    ys, us = np.zeros(steps), np.zeros(steps)
+    for t in range(steps):
+        y = float(Cp.ravel() @ xp)
+        e = xh[-1] - r
+        g = np.cosh(k * np.clip(e, -e_max, e_max))
+        xs = np.concatenate([xh[:-1], [g * e]])
+        du = -float(K_mpc @ xs)
+        u = min(max(u_prev + du, u_min), u_max)
+        du = u - u_prev
+        xp = Ap @ xp + Bp.ravel() * u
+        xh = A @ xh + B.ravel() * du + K_obs * (y - xh[-1])
+        u_prev = u
+        ys[t], us[t] = y, u
+    return ys, us

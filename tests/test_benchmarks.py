@@ -1,0 +1,25 @@
+"""Smoke tests: every benchmark runs with tiny sizes and prints one JSON line (no timing asserted)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .conftest import ROOT
+
+
+def bench(name, *args):
+    p = subprocess.run([sys.executable, "-m", f"benchmarks.{name}", *map(str, args), "--json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 1
+    return json.loads(lines[0])
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_rollout_benchmark_smoke(dtype):
+    out = bench("rollout", "--batch", 7, "--steps", 30, "--repeats", 1, "--dtype", dtype)
+    assert out["batch"] == 7 and out["steps"] == 30 and out["dtype"] == dtype
+    assert out["devices"] >= 1 and out["scenario_steps_per_s"] > 0

@@ -1,0 +1,131 @@
+"""The jitted, batched closed loop against a plain NumPy loop, a Python loop over scenarios,
+float64, finite differences and hand-computed metrics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import ngmpc_jax as ng
+from ngmpc_jax import metrics as M
+
+from . import reference as ref
+
+TS = 0.01
+
+
+def _run(paper_design, params, dist, steps=2000, **kw):
+    plant, _, static, _ = paper_design
+    return ng.rollout(params, jnp.asarray(dist, jnp.float64), plant, static=static, steps=steps, Ts=TS, **kw)
+
+
+@pytest.mark.parametrize("controller", ["ng-cmpc", "cmpc"])
+def test_jax_loop_matches_plain_numpy_loop(paper_cfg, paper_design, controller):
+    plant, _, _, d = paper_design
+    params = ng.params_from_config(paper_cfg, controller=controller)
+    res = _run(paper_design, params, [50.0, 100.0, 150.0], trajectories=True)
+    for i, r in enumerate([50.0, 100.0, 150.0]):
+        ys, us = ref.closed_loop_numpy(np.asarray(plant.Ap), np.asarray(plant.Bp), np.asarray(plant.Cp),
+                                       np.asarray(d.K_mpc), np.asarray(d.K_obs), r, 2000,
+                                       float(params.k), float(params.e_max))
+        np.testing.assert_allclose(np.asarray(res.ys[i]), ys, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(res.us[i]), us, atol=1e-9)
+        assert np.max(np.abs(us)) <= 255.0
+
+
+def test_streaming_metrics_equal_metrics_of_stored_trajectories(paper_cfg, paper_design):
+    params = ng.params_from_config(paper_cfg)
+    dist = [20.0, 50.0, 100.0, 150.0, 200.0]
+    res = _run(paper_design, params, dist, trajectories=True)
+    for i, r in enumerate(dist):
+        want = ng.step_metrics_np(res.ys[i], res.us[i], r, TS)
+        for name in M.METRIC_NAMES:
+            np.testing.assert_allclose(float(getattr(res.metrics, name)[i]), want[name], rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{name} at {r} mm")
+
+
+def _stream(y, u, r, band=0.02):
+    """Drive the streaming accumulator over a given sequence."""
+    steps = len(y)
+    ss = M.ss_window_samples(TS, steps)
+
+    def body(c, yu):
+        yk, uk = yu
+        return M.metrics_update(c, yk, uk, uk, r, Ts=TS, band=band, steps=steps, ss_samples=ss), None
+
+    c, _ = jax.lax.scan(body, M.metrics_init(jnp.float64), (jnp.asarray(y), jnp.asarray(u)))
+    return M.metrics_finalize(c, r, Ts=TS, steps=steps, ss_samples=ss)[0]
+
+
+def test_metrics_on_a_hand_computed_sequence():
+    # r = 10: y crosses 1 between k=1 (0.5) and k=2 (2.5): t10 = (1 + 0.25) Ts;
+    # crosses 9 between k=4 (8) and k=5 (12): t90 = (4 + 0.25) Ts; rise = 3 Ts.
+    # Last sample outside 10 +- 0.2 is k=6 (10.5): settling = 7 Ts. Overshoot 20 %.
+    y = [0.0, 0.5, 2.5, 5.0, 8.0, 12.0, 10.5, 10.1] + [10.0] * 200
+    u = [100.0, -255.0] + [3.0] * (len(y) - 2)
+    m = _stream(y, u, 10.0)
+    assert float(m.rise_time_s) == pytest.approx(3 * TS, abs=1e-12)
+    assert float(m.settling_time_s) == pytest.approx(7 * TS, abs=1e-12)
+    assert float(m.overshoot_pct) == pytest.approx(20.0, abs=1e-10)
+    assert float(m.steady_state_error_mm) == pytest.approx(0.0, abs=1e-12)
+    assert float(m.max_abs_u_pwm) == 255.0
+    # never reaches 90 %, never settles, ends 2 mm short: e_ss over the last 100 samples
+    m = _stream([0.0] + [8.0] * 150, [0.0] * 151, 10.0)
+    assert np.isnan(float(m.rise_time_s)) and np.isnan(float(m.settling_time_s))
+    assert float(m.steady_state_error_mm) == pytest.approx(2.0)
+    assert float(m.overshoot_pct) == 0.0
+    # inside the band from the first sample: settling time 0
+    m = _stream([10.0] * 150, [0.0] * 150, 10.0)
+    assert float(m.settling_time_s) == 0.0
+
+
+def test_vmap_equals_python_loop_over_scenarios(paper_cfg, paper_design):
+    base = ng.params_from_config(paper_cfg)
+    ks = [0.0, 6.0, 12.0, 20.0]
+    Rs = [0.1, 0.5, 0.05, 1.0]
+    alphas = [0.1, 0.3, 0.0, 0.5]
+    dist = [30.0, 80.0, 120.0, 190.0]
+    batched = ng.Params(k=jnp.asarray(ks), e_max=jnp.full(4, 0.1), R=jnp.asarray(Rs),
+                        alpha=jnp.asarray(alphas), poles=jnp.tile(base.poles, (4, 1)))
+    res = _run(paper_design, batched, dist, steps=600, trajectories=True)
+    for i in range(4):
+        p = base._replace(k=jnp.asarray(ks[i]), R=jnp.asarray(Rs[i]), alpha=jnp.asarray(alphas[i]))
+        one = _run(paper_design, p, [dist[i]], steps=600, trajectories=True)
+        np.testing.assert_allclose(np.asarray(res.ys[i]), np.asarray(one.ys[0]), atol=1e-10)
+        for name in M.METRIC_NAMES:
+            np.testing.assert_allclose(float(getattr(res.metrics, name)[i]), float(getattr(one.metrics, name)[0]),
+                                       atol=1e-10)
+
+
+def test_float32_agrees_with_float64(paper_cfg, paper_design):
+    params = ng.params_from_config(paper_cfg)
+    dist = [50.0, 100.0, 150.0, 200.0]
+    r64 = _run(paper_design, params, dist, trajectories=True, dtype="float64")
+    r32 = _run(paper_design, params, dist, trajectories=True, dtype="float32")
+    assert r32.ys.dtype == jnp.float32
+    err = np.max(np.abs(np.asarray(r32.ys, np.float64) - np.asarray(r64.ys)))
+    assert err < 1e-3, f"float32 deviates by {err} mm"
+
+
+def test_no_recompilation_on_second_call(paper_cfg, paper_design):
+    params = ng.params_from_config(paper_cfg)
+    _run(paper_design, params, [10.0, 20.0], steps=333)
+    n = ng.rollout_jit._cache_size()
+    _run(paper_design, params._replace(k=jnp.asarray(3.0), R=jnp.asarray(0.7)), [40.0, 90.0], steps=333)
+    assert ng.rollout_jit._cache_size() == n
+
+
+def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
+    base = ng.params_from_config(paper_cfg)
+    plant, _, static, _ = paper_design
+
+    def loss(k, e_max, R):
+        p = base._replace(k=k, e_max=e_max, R=R)
+        res = ng.rollout(p, jnp.asarray([60.0, 110.0]), plant, static=static, steps=150, Ts=TS)
+        s = res.smooth
+        return jnp.mean(s.itae + 0.1 * s.soft_overshoot_pct + s.soft_settling_s + s.chatter)
+
+    check_grads(loss, (12.0, 0.1, 0.1), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    g = jax.grad(loss, argnums=(0, 1, 2))(12.0, 0.1, 0.1)
+    assert all(np.isfinite(float(x)) and float(x) != 0.0 for x in g)
