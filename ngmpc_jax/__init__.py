@@ -1,31 +1,39 @@
 """ngmpc-jax: tuning nonlinear-gain constrained MPC (NG-CMPC) for pneumatic positioning.
 
-Design and verification run in float64, so importing the package enables JAX's
-64-bit mode (``jax_enable_x64``); rollouts may still run in float32 by asking
-for ``dtype="float32"``.
+The public names below load lazily, so that ``import ngmpc_jax.realtime`` (the
+NumPy-only real-time controller) never imports JAX. Every module that uses JAX
+enables its 64-bit mode first (design and verification run in float64);
+rollouts may still run in float32 with ``dtype="float32"``.
 """
 
-import jax as _jax
+from __future__ import annotations
 
-_jax.config.update("jax_enable_x64", True)
-
-from .config import Config, ConfigError, load_config, parse_config  # noqa: E402
-from .controller import ControllerState, controller_init, controller_step  # noqa: E402
-from .design import Design, Params, Static, make_design, params_from_config, static_from_config  # noqa: E402
-from .metrics import SmoothMetrics, StepMetrics, step_metrics_np  # noqa: E402
-from .model import Plant, augment, plant_from_config  # noqa: E402
-from .nonlinear_gain import k_nl, k_nl_max  # noqa: E402
-from .rollout import RolloutResult, rollout, rollout_jit  # noqa: E402
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "Config", "ConfigError", "load_config", "parse_config",
-    "ControllerState", "controller_init", "controller_step",
-    "Design", "Params", "Static", "make_design", "params_from_config", "static_from_config",
-    "SmoothMetrics", "StepMetrics", "step_metrics_np",
-    "Plant", "augment", "plant_from_config",
-    "k_nl", "k_nl_max",
-    "RolloutResult", "rollout", "rollout_jit",
-    "__version__",
-]
+_EXPORTS = {
+    "Config": "config", "ConfigError": "config", "load_config": "config", "parse_config": "config",
+    "ControllerState": "controller", "controller_init": "controller", "controller_step": "controller",
+    "Design": "design", "Params": "design", "Static": "design", "make_design": "design",
+    "params_from_config": "design", "static_from_config": "design",
+    "SmoothMetrics": "metrics", "StepMetrics": "metrics", "step_metrics_np": "metrics",
+    "Plant": "model", "augment": "model", "plant_from_config": "model",
+    "k_nl": "nonlinear_gain", "k_nl_max": "nonlinear_gain",
+    "RolloutResult": "closed_loop", "rollout": "closed_loop", "rollout_jit": "closed_loop",
+    "RealtimeController": "realtime",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'ngmpc_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -41,6 +41,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run the step experiments of the config")
     _add_common(p)
     p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc"])
+    p.add_argument("--engine", default="jax", choices=["jax", "realtime"],
+                   help="jax: batched JAX rollout; realtime: the NumPy + piqp controller in a plain loop")
     p.add_argument("--distance", dest="distances", action="append", type=float, metavar="MM",
                    help="step distance in mm (repeatable; default: experiment.distances_mm)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
@@ -86,7 +88,8 @@ def _cmd_simulate(args, cfg) -> None:
     from .experiment import simulate
 
     want_traj = args.trajectory or args.out is not None
-    out = simulate(cfg, controller=args.controller, distances_mm=args.distances, trajectories=want_traj)
+    out = simulate(cfg, controller=args.controller, distances_mm=args.distances, trajectories=want_traj,
+                   engine=args.engine)
     if args.out:
         from .io import atomic_dir, write_json
         from .plotting import plot_step_responses

@@ -285,10 +285,6 @@ def _parse_mpc(raw: dict) -> MPCConfig:
     du_max = None if du_max is None else _number("mpc.du_max", du_max)
     if du_min is not None and du_max is not None:
         _check(du_min < du_max, "mpc.du_min", f"< mpc.du_max ({_fmt(du_max)})", du_min)
-    if du_min is not None:
-        _check(du_min < 0, "mpc.du_min", "< 0 (du = 0 must be allowed)", du_min)
-    if du_max is not None:
-        _check(du_max > 0, "mpc.du_max", "> 0 (du = 0 must be allowed)", du_max)
     it = _integer("mpc.qp_iterations", s.get("qp_iterations", d.qp_iterations))
     _check(0 <= it <= 1000, "mpc.qp_iterations", "in [0, 1000] (0: automatic)", it)
     return MPCConfig(Np=Np, N=N, alpha=alpha, R=R, u_min=u_min, u_max=u_max,
@@ -363,23 +359,22 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
 def _check_rate_feasible(cfg: Config) -> None:
     """Amplitude and rate limits must be jointly feasible from every reachable u(k-1).
 
-    From any u(k-1) in [u_min, u_max], du = 0 keeps u in range, so the only way
-    the two sets of limits contradict each other is a rate limit that is not
-    representable by the Laguerre parametrisation over the constrained samples.
-    With a one-sided rate window containing 0 the problem always has eta = 0 as
-    a feasible point; what remains to reject is a rate window narrower than one
-    PWM count, which the 8-bit valve cannot realise.
+    If ``du_min <= 0 <= du_max`` then ``du = 0`` (``eta = 0``) satisfies both
+    sets of limits from any ``u(k-1)`` in ``[u_min, u_max]``, so the QP is always
+    feasible. If the rate window excludes 0, the input must keep moving, and
+    from ``u(k-1) = u_max`` (or ``u_min``) no admissible move exists: reject it.
     """
-    lo = cfg.mpc.du_min if cfg.mpc.du_min is not None else -math.inf
-    hi = cfg.mpc.du_max if cfg.mpc.du_max is not None else math.inf
-    if hi - lo < 1.0:
+    lo, hi = cfg.mpc.du_min, cfg.mpc.du_max
+    if lo is not None and lo > 0:
         raise ConfigError(
-            f"mpc.du_max - mpc.du_min must be >= 1 PWM count to be realisable, got {_fmt(hi - lo)}"
+            f"mpc.du_min must be <= 0, got {_fmt(lo)}: with u(k-1) = mpc.u_max ({_fmt(cfg.mpc.u_max)}) "
+            "no input satisfies both the rate and the amplitude limits (infeasible)"
         )
-    span = cfg.mpc.u_max - cfg.mpc.u_min
-    if -lo > span or hi > span:
-        # Not infeasible, but a rate bound wider than the amplitude range is inactive; accept.
-        pass
+    if hi is not None and hi < 0:
+        raise ConfigError(
+            f"mpc.du_max must be >= 0, got {_fmt(hi)}: with u(k-1) = mpc.u_min ({_fmt(cfg.mpc.u_min)}) "
+            "no input satisfies both the rate and the amplitude limits (infeasible)"
+        )
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:

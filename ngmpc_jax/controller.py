@@ -22,6 +22,8 @@ CMPC is the same loop with ``k = 0`` (then ``k_nl = 1``).
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 from typing import NamedTuple
 
 import jax.numpy as jnp

@@ -17,6 +17,8 @@ rows with ``jax.numpy``; nothing on this path is precomputed in NumPy, so
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import dataclasses
 from typing import NamedTuple
 
@@ -24,6 +26,7 @@ import jax.numpy as jnp
 
 from . import dmpc, model, observer
 from .config import Config
+from .qp import QPData, qp_data
 
 __all__ = ["Params", "Static", "Design", "make_design", "params_from_config", "static_from_config"]
 
@@ -63,7 +66,7 @@ class Design(NamedTuple):
     ``A (n+1, n+1)``, ``B (n+1, 1)``, ``C (1, n+1)``, ``Al (N, N)``, ``L0 (N,)``,
     ``Omega (N, N)``, ``Psi (N, n+1)``, ``K_mpc (n+1,)``, ``K_obs (n+1,)``,
     ``K_eta = Omega^-1 Psi (N, n+1)``, ``M (m, N)`` amplitude rows,
-    ``Mdu (m, N)`` rate rows.
+    ``Mdu (m, N)`` rate rows, and the state-independent QP data (:class:`ngmpc_jax.qp.QPData`).
     """
 
     A: object
@@ -78,6 +81,7 @@ class Design(NamedTuple):
     K_eta: object
     M: object
     Mdu: object
+    qp: QPData
 
 
 def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
@@ -89,7 +93,8 @@ def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
     K_obs = observer.observer_gain(A, C, params.poles)
     M = dmpc.amplitude_rows(Al, L0, static.n_constrained)
     Mdu = dmpc.rate_rows(Al, L0, static.n_constrained)
-    return Design(A, B, C, Al, L0, Omega, Psi, K_mpc, K_obs, K_eta, M, Mdu)
+    return Design(A, B, C, Al, L0, Omega, Psi, K_mpc, K_obs, K_eta, M, Mdu,
+                  qp_data(Omega, L0, M, Mdu, static))
 
 
 def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:

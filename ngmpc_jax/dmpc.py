@@ -18,6 +18,8 @@ is ``sum_{i<=j} L(i)^T`` so that ``u(k+j) = u(k-1) + M[j] eta``; the rate rows
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import jax
 import jax.numpy as jnp
 

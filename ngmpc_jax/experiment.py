@@ -7,6 +7,8 @@ returns the metrics of :mod:`ngmpc_jax.metrics` per distance.
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import math
 
 import jax.numpy as jnp
@@ -17,12 +19,13 @@ from .design import make_design, params_from_config, static_from_config
 from .metrics import METRIC_NAMES
 from .model import plant_from_config
 from .nonlinear_gain import k_nl_max
-from .rollout import rollout
+from .closed_loop import rollout
 from .stability import closed_loop_matrix, knl_stability_bound, spectral_radius
 
-__all__ = ["design_summary", "simulate", "CONTROLLERS"]
+__all__ = ["design_summary", "simulate", "CONTROLLERS", "ENGINES"]
 
 CONTROLLERS = ("ng-cmpc", "cmpc")
+ENGINES = ("jax", "realtime")
 
 
 def _list(x):
@@ -68,14 +71,23 @@ def _finite_or_none(v: float):
 
 
 def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
-             trajectories: bool = False) -> dict:
-    """Run the step experiments; JSON-ready ``{"controller", "results": [...]}``."""
+             trajectories: bool = False, engine: str = "jax") -> dict:
+    """Run the step experiments; JSON-ready ``{"controller", "results": [...]}``.
+
+    ``engine="jax"`` runs the batched rollout; ``engine="realtime"`` runs the
+    NumPy + piqp :class:`~ngmpc_jax.realtime.RealtimeController` in a plain
+    loop against a NumPy plant. Both report the same metrics.
+    """
     if controller not in CONTROLLERS:
         raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if engine not in ENGINES:
+        raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     dist = list(cfg.experiment.distances_mm if not distances_mm else distances_mm)
     for x in dist:
         if not (0.0 < x <= cfg.plant.stroke_mm) or not math.isfinite(x):
             raise ConfigError(f"--distance must be in (0, {cfg.plant.stroke_mm:g}] mm (the stroke), got {x:g}")
+    if engine == "realtime":
+        return _simulate_realtime(cfg, controller, dist, trajectories)
     plant = plant_from_config(cfg.plant)
     res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
                   plant, static=static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
@@ -89,5 +101,25 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         if trajectories:
             row["y_mm"] = np.asarray(res.ys[i], np.float64).tolist()
             row["u_pwm"] = np.asarray(res.us[i], np.float64).tolist()
+        results.append(row)
+    return {"controller": controller, "results": results}
+
+
+def _simulate_realtime(cfg: Config, controller: str, dist: list, trajectories: bool) -> dict:
+    from .metrics import step_metrics_np
+    from .realtime import RealtimeController, simulate_plant_loop
+
+    plant = plant_from_config(cfg.plant)
+    params = params_from_config(cfg, controller=controller)
+    static = static_from_config(cfg)
+    ctl = RealtimeController.from_design(make_design(plant, params, static), params, static)
+    results = []
+    for r in dist:
+        ys, us = simulate_plant_loop(ctl, cfg.plant.Ap, cfg.plant.Bp, cfg.plant.Cp, float(r), cfg.steps)
+        m = step_metrics_np(ys, us, float(r), cfg.plant.Ts, cfg.experiment.settling_band)
+        row = {"distance_mm": float(r), **{k: _finite_or_none(v) for k, v in m.items()}}
+        if trajectories:
+            row["y_mm"] = ys.tolist()
+            row["u_pwm"] = us.tolist()
         results.append(row)
     return {"controller": controller, "results": results}

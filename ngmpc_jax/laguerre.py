@@ -11,6 +11,8 @@ vector ``eta`` of ``N`` entries.
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 __all__ = ["lagd", "laguerre_sequence"]
 
 

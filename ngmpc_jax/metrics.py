@@ -30,6 +30,8 @@ Smooth surrogates (differentiable almost everywhere, for tuning), also streamed:
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import math
 from typing import NamedTuple
 

@@ -52,6 +52,7 @@ class Plant(NamedTuple):
 def plant_from_config(plant_cfg, xp=None) -> Plant:
     """Build a :class:`Plant` of float64 arrays from a validated ``PlantConfig``."""
     if xp is None:
+        from . import _x64  # noqa: F401, PLC0415
         import jax.numpy as xp  # noqa: PLC0415
     Ap = xp.asarray(np.asarray(plant_cfg.Ap, dtype=np.float64))
     Bp = xp.asarray(np.asarray(plant_cfg.Bp, dtype=np.float64).reshape(-1, 1))
@@ -62,6 +63,7 @@ def plant_from_config(plant_cfg, xp=None) -> Plant:
 def augment(Ap, Bp, Cp, xp=None):
     """Augmented model ``(A, B, C)`` of eq. (8) from the plant of eq. (1)."""
     if xp is None:
+        from . import _x64  # noqa: F401, PLC0415
         import jax.numpy as xp  # noqa: PLC0415
     n = Ap.shape[0]
     CA = Cp @ Ap
@@ -131,6 +133,7 @@ class PlantState(NamedTuple):
 
 def plant_init(n: int, dtype) -> PlantState:
     """Plant at rest at ``y = 0`` with ``u(-1) = 0``."""
+    from . import _x64  # noqa: F401, PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
 
     z = jnp.zeros((), dtype)

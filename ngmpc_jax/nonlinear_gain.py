@@ -8,6 +8,8 @@ Paper: ``k = 12``, ``e_max = 0.1`` give ``k_nl(e_max) = 1.811``.
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import jax.numpy as jnp
 
 __all__ = ["k_nl", "k_nl_max", "scaled_error"]

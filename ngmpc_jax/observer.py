@@ -13,6 +13,8 @@ Ackermann's formula gives it in closed form, differentiable in the poles::
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import jax.numpy as jnp
 
 from ._soa import matvec

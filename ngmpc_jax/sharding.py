@@ -13,6 +13,8 @@ the same program after ``jax.distributed.initialize()``.
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -21,6 +21,8 @@ on the observer poles (as long as they are inside the unit disk).
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import jax.numpy as jnp
 import numpy as np
 

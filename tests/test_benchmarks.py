@@ -23,3 +23,14 @@ def test_rollout_benchmark_smoke(dtype):
     out = bench("rollout", "--batch", 7, "--steps", 30, "--repeats", 1, "--dtype", dtype)
     assert out["batch"] == 7 and out["steps"] == 30 and out["dtype"] == dtype
     assert out["devices"] >= 1 and out["scenario_steps_per_s"] > 0
+
+
+def test_rollout_benchmark_smoke_n_constrained_3():
+    out = bench("rollout", "--batch", 5, "--steps", 40, "--repeats", 1, "--n-constrained", 3)
+    assert out["n_constrained"] == 3 and out["scenario_steps_per_s"] > 0
+
+
+def test_realtime_benchmark_smoke():
+    out = bench("realtime", "--steps", 300)
+    assert out["steps"] == 300 and 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"]
+    assert 0 < out["qp_fraction"] < 1

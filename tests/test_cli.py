@@ -166,3 +166,30 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert p.stderr.strip() == "ngmpc simulate: error: mpc.R must be > 0, got -1"
+
+
+@pytest.mark.parametrize("override,field", [
+    ("mpc.n_constrained=21", "mpc.n_constrained"),
+    ("mpc.du_min=5.0", "mpc.du_min"),       # rate window excludes 0: infeasible from u_max
+    ("mpc.du_max=-5.0", "mpc.du_max"),
+])
+def test_bad_qp_settings(capsys, override, field):
+    rc, _, err = run(capsys, "simulate", PAPER, "--set", override)
+    assert rc == 2 and field in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_rate_window_order(capsys):
+    rc, _, err = run(capsys, "simulate", PAPER, "--set", "mpc.du_min=-1.0", "--set", "mpc.du_max=-2.0")
+    assert rc == 2 and "mpc.du_m" in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_engine_realtime_same_json_shape(capsys):
+    rc, out, err = run(capsys, "simulate", PAPER, "--json", "--engine", "realtime", "--distance", "60",
+                       "--set", "mpc.n_constrained=3", "--set", "experiment.duration_s=4")
+    assert rc == 0, err
+    d = json.loads(out)
+    rc2, out2, _ = run(capsys, "simulate", PAPER, "--json", "--distance", "60",
+                       "--set", "mpc.n_constrained=3", "--set", "experiment.duration_s=4")
+    d2 = json.loads(out2)
+    assert set(d["results"][0]) == set(d2["results"][0])
+    assert d["results"][0]["settling_time_s"] == pytest.approx(d2["results"][0]["settling_time_s"], abs=1e-9)

@@ -29,6 +29,8 @@ simulating it in float32 would test a different plant (about 3e-3 mm off at
 
 from __future__ import annotations
 
+from . import _x64  # noqa: F401  (float64 on)
+
 import functools
 from typing import NamedTuple
 
