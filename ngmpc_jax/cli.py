@@ -48,7 +48,58 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.add_argument("--trajectory", action="store_true", help="include y_mm and u_pwm arrays in the JSON")
     p.add_argument("--out", metavar="DIR", help="write trajectories.csv, metrics.json and step_response.png")
+    p = sub.add_parser("montecarlo", help="robustness Monte Carlo over perturbed plants")
+    _add_common(p)
+    p.add_argument("--gains", metavar="FILE",
+                   help="take k, e_max, R, alpha and the observer poles from this config (e.g. a tuned.toml)")
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc"])
+    p.add_argument("--n", type=int, default=1000, help="number of perturbed scenarios (default 1000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", metavar="DIR", required=True)
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-host runs; see the README)")
+    p.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _cmd_montecarlo(args, cfg) -> None:
+    from .config import ConfigError
+    from .experiment import montecarlo_params
+
+    if args.n < 1:
+        raise ConfigError(f"--n must be >= 1, got {args.n}")
+    if not 0 <= args.seed < 2**32:
+        raise ConfigError(f"--seed must be in [0, 2^32), got {args.seed}")
+    params = montecarlo_params(cfg, args.controller, args.gains)
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()
+    from tuning.montecarlo import FAILURE_REASONS, run_montecarlo, scenarios_csv, summarise
+
+    from . import __version__
+    from .io import atomic_dir, write_json
+    from .metrics import METRIC_NAMES
+    from .plotting import plot_envelope, plot_failures, plot_histograms
+
+    res = run_montecarlo(cfg, params, args.n, args.seed, progress=not args.no_progress)
+    summary = summarise(res, controller=args.controller, config=cfg.source, package_version=__version__)
+    with atomic_dir(args.out) as tmp:
+        write_json(tmp / "summary.json", summary)
+        (tmp / "scenarios.csv").write_text(scenarios_csv(res))
+        name = Path(cfg.source).name
+        plot_histograms(tmp / "histograms.png", res.metrics, METRIC_NAMES, f"{args.controller.upper()}, {args.n} perturbed plants ({name})")
+        if res.envelope:
+            plot_envelope(tmp / "envelope.png", res.envelope,
+                          f"{args.controller.upper()}: median and p5-p95 of {min(args.n, cfg.montecarlo.envelope_scenarios)} perturbed plants")
+        plot_failures(tmp / "failures.png", summary["failures"], args.n, f"failures by reason ({args.controller.upper()})")
+    m = summary["metrics"]
+    counts = ", ".join(f"{k} {summary['failures'][k]}" for k in FAILURE_REASONS)
+    fmt = lambda d: "n/a" if d["p50"] is None else f"{d['p50']:.3f} (p95 {d['p95']:.3f})"  # noqa: E731
+    print(f"{args.n} scenarios x {len(res.distances_mm)} distances on {summary['devices']} device(s) in "
+          f"{res.wall_s:.1f} s: failure rate {100 * summary['failure_rate']:.2f} % "
+          f"({counts}); "
+          f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} %. Wrote {args.out}/")
 
 
 def _cmd_design(args, cfg) -> None:
@@ -68,6 +119,13 @@ def _cmd_design(args, cfg) -> None:
     print(f"k_nl stability bound = {s['knl_stability_bound']}   (constant k_nl on the error gain; paper: 2.96)")
     print(f"closed-loop spectral radius: {s['closed_loop_spectral_radius']:.6f} at k_nl = 1, "
           f"{s['closed_loop_spectral_radius_at_k_nl_max']:.6f} at k_nl(e_max)")
+    j = s["jury_stable"]
+    print(f"Jury test of the nominal loop: {'stable' if j['at_k_nl_1'] else 'UNSTABLE'} at k_nl = 1, "
+          f"{'stable' if j['at_k_nl_max'] else 'UNSTABLE'} at k_nl(e_max)")
+    rs = s["robust_stability"]
+    print(f"robust stability over {rs['n_plants']} perturbed linear plants ([perturbations] gain, poles, delay): "
+          f"{100 * rs['stable_fraction_at_k_nl_1']:.1f} % stable at k_nl = 1, "
+          f"{100 * rs['stable_fraction_at_k_nl_max']:.1f} % at k_nl(e_max); gain margin {rs['gain_margin']}")
 
 
 def _fmt_metric(v, unit: str) -> str:
@@ -118,12 +176,24 @@ def _cmd_simulate(args, cfg) -> None:
         print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
 
 
-_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate}
+_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo}
+
+
+def _use_all_cores() -> None:
+    """On a CPU host, one XLA device per core (set before JAX starts; an explicit XLA_FLAGS wins)."""
+    import os
+
+    if "jax" in sys.modules:
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    _use_all_cores()
     from .config import ConfigError, load_config
 
     try:

@@ -41,7 +41,9 @@ from . import metrics as _m
 from . import sharding
 from .controller import controller_init, controller_step
 from .design import Params, Static, make_design
-from .model import Plant, plant_init, plant_output, plant_step
+from .model import Plant, plant_init, plant_output
+from .perturbations import (Perturbation, PerturbationStatic, nominal_perturbation, perturbed_init,
+                            perturbed_measure, perturbed_step)
 
 __all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched"]
 
@@ -51,6 +53,10 @@ class RolloutResult(NamedTuple):
     smooth: _m.SmoothMetrics     # each leaf (B,)
     ys: object                   # (B, T) mm, or None
     us: object                   # (B, T) PWM counts, or None
+
+
+_FLOAT_FIELDS = ("gain", "gain_extend", "gain_retract", "deadzone_extend", "deadzone_retract", "stiction",
+                 "coulomb", "encoder_mm", "noise_std_mm")
 
 
 def params_batched(params: Params) -> bool:
@@ -68,26 +74,30 @@ def _plant_dtype(dtype):
     return jnp.dtype(jnp.float64)
 
 
-def _single(params: Params, r, plant: Plant, design_plant: Plant, *, static: Static,
-            steps: int, Ts: float, band: float, dtype, trajectories: bool):
+def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: Plant, *, static: Static,
+            steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic):
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
     pdt = _plant_dtype(dtype)
     pl = _cast(plant, pdt)
+    pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(pdt) for f in _FLOAT_FIELDS})
     r = jnp.asarray(r, dtype)
     n = pl.Ap.shape[0]
     ss = _m.ss_window_samples(Ts, steps)
 
-    def body(carry, _):
+    def body(carry, k):
         xp, cs, mc = carry
-        y = plant_output(pl, xp).astype(dtype)
+        y_rod = plant_output(pl, xp.plant)
+        y = perturbed_measure(pert, pstatic, y_rod, k).astype(dtype)
         cs, (u, du) = controller_step(design, p, static, cs, y, r)
-        xp = plant_step(pl, xp, u.astype(pdt))
-        mc = _m.metrics_update(mc, y, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
-        return (xp, cs, mc), ((y, u) if trajectories else None)
+        xp = perturbed_step(pl, pert, pstatic, xp, u.astype(pdt))
+        # Metrics are of the rod's true position, not of the noisy measurement.
+        y_true = y_rod.astype(dtype)
+        mc = _m.metrics_update(mc, y_true, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
+        return (xp, cs, mc), ((y_true, u) if trajectories else None)
 
-    init = (plant_init(n, pdt), controller_init(n + 1, dtype), _m.metrics_init(dtype))
-    (_, _, mc), traj = jax.lax.scan(body, init, None, length=steps)
+    init = (perturbed_init(plant_init(n, pdt), pstatic), controller_init(n + 1, dtype), _m.metrics_init(dtype))
+    (_, _, mc), traj = jax.lax.scan(body, init, jnp.arange(steps, dtype=jnp.int32))
     exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
     ys, us = traj if trajectories else (None, None)
     return RolloutResult(exact, smooth, ys, us)
@@ -95,11 +105,18 @@ def _single(params: Params, r, plant: Plant, design_plant: Plant, *, static: Sta
 
 def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | None = None, *,
             static: Static, steps: int, Ts: float, band: float = 0.02,
-            dtype: str = "float64", trajectories: bool = False, devices=None) -> RolloutResult:
+            dtype: str = "float64", trajectories: bool = False, devices=None,
+            perturbation: Perturbation | None = None,
+            perturbation_static: PerturbationStatic | None = None) -> RolloutResult:
     """Run ``B = len(distances_mm)`` closed-loop step responses. See the module docstring.
 
     ``devices`` (default: all of ``jax.devices()``) share the scenario axis;
     the numbers do not depend on how many there are.
+
+    ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with
+    displaced poles); ``perturbation`` (each leaf ``(B,)``, see
+    :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the plant
+    step. Metrics are computed on the rod's true position.
 
     Inputs are canonicalised to float64 arrays here, so that Python floats,
     NumPy scalars and JAX arrays all hit the same compiled program; the
@@ -110,18 +127,25 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     plant = Plant(*(jnp.asarray(x, f64) for x in plant))
     design_plant = plant if design_plant is None else Plant(*(jnp.asarray(x, f64) for x in design_plant))
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
+    B = distances_mm.shape[0]
+    if perturbation is None:
+        nom = nominal_perturbation()
+        perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), nom)
+        perturbation_static = PerturbationStatic()
+    elif perturbation_static is None:
+        raise ValueError("perturbation_static is required with perturbation")
     run = functools.partial(rollout_jit, static=static, steps=int(steps), Ts=float(Ts), band=float(band),
-                            dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories))
+                            dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories),
+                            pstatic=perturbation_static)
     n_dev = len(jax.devices()) if devices is None else len(devices)
     if n_dev == 1 or _is_tracer(distances_mm, params):
-        return run(params, distances_mm, plant, design_plant)
+        return run(params, distances_mm, plant, perturbation, design_plant)
     # Shard the scenario axis over the devices (padded to a multiple of their count).
-    B = distances_mm.shape[0]
     n_pad = (-B) % n_dev
     mesh = sharding.batch_mesh(devices)
-    args = sharding.pad_batch((params, distances_mm), B, n_pad)
+    args = sharding.pad_batch((params, distances_mm, plant, perturbation), B, n_pad)
     args = sharding.shard_batch(args, mesh, B + n_pad)
-    out = run(args[0], args[1], plant, design_plant)
+    out = run(args[0], args[1], args[2], args[3], design_plant)
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
 
 
@@ -130,13 +154,14 @@ def _is_tracer(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories"))
-def rollout_jit(params: Params, distances_mm, plant: Plant, design_plant: Plant, *,
+@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories", "pstatic"))
+def rollout_jit(params: Params, distances_mm, plant: Plant, perturbation: Perturbation, design_plant: Plant, *,
                 static: Static, steps: int, Ts: float, band: float,
-                dtype: str, trajectories: bool) -> RolloutResult:
+                dtype: str, trajectories: bool, pstatic: PerturbationStatic) -> RolloutResult:
     """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
     p_axis = 0 if params_batched(params) else None
-    fn = functools.partial(_single, plant=plant, design_plant=design_plant, static=static,
+    plant_axis = 0 if plant.Ap.ndim == 3 else None
+    fn = functools.partial(_single, design_plant=design_plant, static=static,
                            steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories)
-    return jax.vmap(fn, in_axes=(p_axis, 0))(params, distances_mm)
+                           trajectories=trajectories, pstatic=pstatic)
+    return jax.vmap(fn, in_axes=(p_axis, 0, plant_axis, 0))(params, distances_mm, plant, perturbation)

@@ -9,6 +9,10 @@ A config file has the sections of the paper's Table 1
     [observer]         poles (n + 1 real numbers inside the unit disk)
     [nonlinear_gain]   k, e_max [mm]
     [experiment]       distances_mm, duration_s, settling_band, dtype
+    [perturbations]    optional: one distribution per family of :mod:`ngmpc_jax.perturbations`
+                       (a number, or {dist = "fixed" | "uniform" | "normal" | "lognormal" | "choice", ...}),
+                       pwm_quantise, end_stops
+    [montecarlo]       optional: overshoot_limit_pct, chunk_size, envelope_scenarios, dtype
 
 Units everywhere: position y in mm, valve command u in 8-bit PWM counts
 (+255 extends through valve 1, -255 retracts through valve 2), time in s.
@@ -31,6 +35,10 @@ import numpy as np
 
 __all__ = [
     "ConfigError",
+    "Distribution",
+    "PerturbationsConfig",
+    "MonteCarloConfig",
+    "PERTURBATION_FAMILIES",
     "PlantConfig",
     "MPCConfig",
     "ObserverConfig",
@@ -105,12 +113,81 @@ class ExperimentConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class Distribution:
+    """A scalar distribution: ``fixed`` (value), ``uniform`` (low, high), ``normal`` (mean, std),
+    ``lognormal`` (mean, sigma of the logarithm), ``choice`` (values, p)."""
+
+    dist: str = "fixed"
+    value: float = 0.0
+    low: float = 0.0
+    high: float = 0.0
+    mean: float = 0.0
+    std: float = 0.0
+    sigma: float = 0.0
+    values: tuple[float, ...] = ()
+    p: tuple[float, ...] = ()
+
+    @property
+    def is_fixed(self) -> bool:
+        return self.dist == "fixed"
+
+    def support_max(self) -> float:
+        """Largest value a draw can take (inf for unbounded distributions)."""
+        if self.dist == "fixed":
+            return self.value
+        if self.dist == "uniform":
+            return self.high
+        if self.dist == "choice":
+            return max(self.values)
+        return math.inf
+
+
+# Family -> (nominal value, lower bound of its parameters, integer?, meaning)
+PERTURBATION_FAMILIES = {
+    "gain": (1.0, 0.0, False, "multiplicative drive gain (payload, supply pressure)"),
+    "gain_extend": (1.0, 0.0, False, "extra gain factor for u > 0"),
+    "gain_retract": (1.0, 0.0, False, "extra gain factor for u < 0"),
+    "pole_shift": (0.0, -math.inf, False, "additive shift of each plant pole"),
+    "deadzone_extend": (0.0, 0.0, False, "valve dead-zone for u > 0, PWM counts"),
+    "deadzone_retract": (0.0, 0.0, False, "valve dead-zone for u < 0, PWM counts"),
+    "delay": (0, 0, True, "transport delay, samples"),
+    "stiction": (0.0, 0.0, False, "drive below which the rod holds, PWM counts"),
+    "coulomb": (0.0, 0.0, False, "Coulomb friction loss, PWM counts"),
+    "encoder_mm": (0.0, 0.0, False, "encoder resolution, mm (0: none)"),
+    "noise_std_mm": (0.0, 0.0, False, "measurement noise standard deviation, mm"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbationsConfig:
+    families: tuple[tuple[str, Distribution], ...] = ()
+    pwm_quantise: bool = False
+    end_stops: bool = False
+
+    def get(self, name: str) -> Distribution:
+        for k, v in self.families:
+            if k == name:
+                return v
+        return Distribution("fixed", value=float(PERTURBATION_FAMILIES[name][0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloConfig:
+    overshoot_limit_pct: float = 10.0
+    chunk_size: int = 65536
+    envelope_scenarios: int = 256
+    dtype: str = "float32"
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     plant: PlantConfig
     mpc: MPCConfig
     observer: ObserverConfig
     nonlinear_gain: NonlinearGainConfig
     experiment: ExperimentConfig
+    perturbations: PerturbationsConfig = PerturbationsConfig()
+    montecarlo: MonteCarloConfig = MonteCarloConfig()
     source: str = "<dict>"
 
     @property
@@ -125,6 +202,8 @@ _SECTIONS: dict[str, type] = {
     "observer": ObserverConfig,
     "nonlinear_gain": NonlinearGainConfig,
     "experiment": ExperimentConfig,
+    "perturbations": PerturbationsConfig,
+    "montecarlo": MonteCarloConfig,
 }
 # Sections later issues add; accepted and kept verbatim so a config written for a
 # newer feature still loads for the commands that do not use it.
@@ -206,6 +285,8 @@ def _section(raw: dict, name: str, required: bool = True) -> dict:
         raise ConfigError(f"{name} must be a table [{name}], got {_fmt(sec)}")
     cls = _SECTIONS[name]
     known = {f.name for f in dataclasses.fields(cls)}
+    if cls is PerturbationsConfig:
+        known = (known - {"families"}) | set(PERTURBATION_FAMILIES)
     for key in sec:
         if key not in known:
             raise ConfigError(
@@ -335,6 +416,89 @@ def _parse_experiment(raw: dict, stroke_mm: float, Ts: float) -> ExperimentConfi
     return ExperimentConfig(distances_mm=dist, duration_s=dur, settling_band=band, dtype=dtype)
 
 
+def _parse_distribution(field: str, v: Any, lower: float, integer: bool) -> Distribution:
+    num = _integer if integer else _number
+
+    def bounded(f: str, x: Any) -> float:
+        x = num(f, x)
+        _check(x >= lower, f, f">= {_fmt(lower)}", x)
+        return float(x)
+
+    if not isinstance(v, dict):
+        return Distribution("fixed", value=bounded(field, v))
+    kinds = {"fixed": {"value"}, "uniform": {"low", "high"}, "normal": {"mean", "std"},
+             "lognormal": {"mean", "sigma"}, "choice": {"values", "p"}}
+    kind = v.get("dist", "fixed")
+    if kind not in kinds:
+        raise ConfigError(f"{field}.dist must be one of {', '.join(kinds)}, got {_fmt(kind)}")
+    for key in v:
+        if key != "dist" and key not in kinds[kind]:
+            raise ConfigError(f"{field}.{key} is not a parameter of a {kind} distribution "
+                              f"(parameters: {', '.join(sorted(kinds[kind]))})")
+    if integer and kind in ("normal", "lognormal"):
+        raise ConfigError(f"{field}.dist must be fixed, uniform or choice for an integer family, got {kind!r}")
+    if kind == "fixed":
+        return Distribution("fixed", value=bounded(f"{field}.value", _require(v, field, "value")))
+    if kind == "uniform":
+        lo = bounded(f"{field}.low", _require(v, field, "low"))
+        hi = bounded(f"{field}.high", _require(v, field, "high"))
+        _check(lo <= hi, f"{field}.low", f"<= {field}.high ({_fmt(hi)})", lo)
+        return Distribution("uniform", low=lo, high=hi)
+    if kind == "normal":
+        mean = _number(f"{field}.mean", _require(v, field, "mean"))
+        std = _number(f"{field}.std", _require(v, field, "std"))
+        _check(std >= 0, f"{field}.std", ">= 0", std)
+        return Distribution("normal", mean=mean, std=std)
+    if kind == "lognormal":
+        mean = _number(f"{field}.mean", _require(v, field, "mean"))
+        sigma = _number(f"{field}.sigma", _require(v, field, "sigma"))
+        _check(sigma >= 0, f"{field}.sigma", ">= 0", sigma)
+        _check(lower <= 0, f"{field}.dist", "a distribution whose draws respect the family's bounds", kind)
+        return Distribution("lognormal", mean=mean, sigma=sigma)
+    vals = _require(v, field, "values")
+    if not isinstance(vals, list) or not vals:
+        raise ConfigError(f"{field}.values must be a non-empty list, got {_fmt(vals)}")
+    values = tuple(bounded(f"{field}.values[{i}]", x) for i, x in enumerate(vals))
+    p = v.get("p")
+    if p is None:
+        probs = tuple(1.0 / len(values) for _ in values)
+    else:
+        probs = _vector(f"{field}.p", p, len(values))
+        for i, x in enumerate(probs):
+            _check(0.0 <= x <= 1.0, f"{field}.p[{i}]", "in [0, 1]", x)
+        _check(abs(sum(probs) - 1.0) < 1e-9, f"{field}.p", "summing to 1", round(sum(probs), 12))
+    return Distribution("choice", values=values, p=tuple(probs))
+
+
+def _parse_perturbations(raw: dict) -> PerturbationsConfig:
+    s = _section(raw, "perturbations", required=False)
+    fams = []
+    for name, (_, lower, integer, _) in PERTURBATION_FAMILIES.items():
+        if name in s:
+            fams.append((name, _parse_distribution(f"perturbations.{name}", s[name], lower, integer)))
+    flags = {}
+    for key in ("pwm_quantise", "end_stops"):
+        v = s.get(key, False)
+        if not isinstance(v, bool):
+            raise ConfigError(f"perturbations.{key} must be true or false, got {_fmt(v)}")
+        flags[key] = v
+    return PerturbationsConfig(families=tuple(fams), **flags)
+
+
+def _parse_montecarlo(raw: dict) -> MonteCarloConfig:
+    s = _section(raw, "montecarlo", required=False)
+    d = MonteCarloConfig()
+    lim = _number("montecarlo.overshoot_limit_pct", s.get("overshoot_limit_pct", d.overshoot_limit_pct))
+    _check(lim >= 0, "montecarlo.overshoot_limit_pct", ">= 0 %", lim)
+    chunk = _integer("montecarlo.chunk_size", s.get("chunk_size", d.chunk_size))
+    _check(chunk >= 1, "montecarlo.chunk_size", ">= 1", chunk)
+    env = _integer("montecarlo.envelope_scenarios", s.get("envelope_scenarios", d.envelope_scenarios))
+    _check(env >= 0, "montecarlo.envelope_scenarios", ">= 0", env)
+    dtype = s.get("dtype", d.dtype)
+    _check(dtype in ("float32", "float64"), "montecarlo.dtype", "'float32' or 'float64'", dtype)
+    return MonteCarloConfig(overshoot_limit_pct=lim, chunk_size=chunk, envelope_scenarios=env, dtype=dtype)
+
+
 def parse_config(raw: dict, source: str = "<dict>") -> Config:
     """Validate a raw TOML dictionary into a :class:`Config`."""
     if not isinstance(raw, dict):
@@ -350,7 +514,8 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
     gain = _parse_gain(raw)
     exp = _parse_experiment(raw, plant.stroke_mm, plant.Ts)
     cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
-                 experiment=exp, source=source)
+                 experiment=exp, perturbations=_parse_perturbations(raw),
+                 montecarlo=_parse_montecarlo(raw), source=source)
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg
@@ -423,9 +588,22 @@ def config_to_dict(cfg: Config) -> dict:
     """The config as a plain TOML-ready dictionary (optional keys left out when unset)."""
     out: dict[str, dict] = {}
     for name in _SECTIONS:
+        if name == "perturbations":
+            pc = cfg.perturbations
+            sec = {"pwm_quantise": pc.pwm_quantise, "end_stops": pc.end_stops}
+            for fam, dist in pc.families:
+                sec[fam] = _distribution_to_dict(dist)
+            out[name] = sec
+            continue
         sec = dataclasses.asdict(getattr(cfg, name))
         out[name] = {k: _plain(v) for k, v in sec.items() if v is not None}
     return out
+
+
+def _distribution_to_dict(d: Distribution) -> dict:
+    keys = {"fixed": ("value",), "uniform": ("low", "high"), "normal": ("mean", "std"),
+            "lognormal": ("mean", "sigma"), "choice": ("values", "p")}[d.dist]
+    return {"dist": d.dist, **{k: _plain(getattr(d, k)) for k in keys}}
 
 
 def _plain(v: Any) -> Any:

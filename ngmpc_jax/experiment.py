@@ -20,7 +20,7 @@ from .metrics import METRIC_NAMES
 from .model import plant_from_config
 from .nonlinear_gain import k_nl_max
 from .closed_loop import rollout
-from .stability import closed_loop_matrix, knl_stability_bound, spectral_radius
+from .stability import closed_loop_matrix, knl_stability_bound, perturbed_loop_stable, spectral_radius
 
 __all__ = ["design_summary", "simulate", "CONTROLLERS", "ENGINES"]
 
@@ -54,7 +54,40 @@ def design_summary(cfg: Config) -> dict:
         "knl_stability_bound": round(knl_stability_bound(plant, d, tol=1e-4), 2),
         "closed_loop_spectral_radius": float(spectral_radius(closed_loop_matrix(plant, d, 1.0))),
         "closed_loop_spectral_radius_at_k_nl_max": float(spectral_radius(closed_loop_matrix(plant, d, knl_max))),
+        "jury_stable": {"at_k_nl_1": bool(_jury_nominal(cfg, d, 1.0)), "at_k_nl_max": bool(_jury_nominal(cfg, d, knl_max))},
+        "robust_stability": robust_stability(cfg, d, knl_max),
     }
+
+
+def _jury_nominal(cfg: Config, d, g: float) -> bool:
+    Ap, Bp, Cp = (np.asarray(x, np.float64) for x in (cfg.plant.Ap, cfg.plant.Bp, cfg.plant.Cp))
+    return bool(perturbed_loop_stable(d, Ap, Bp.reshape(-1, 1), Cp.reshape(1, -1), [1.0], [0], g=g)[0])
+
+
+def robust_stability(cfg: Config, d, knl_max: float, n: int = 1000, seed: int = 0) -> dict:
+    """Jury test of the linear loop over ``n`` perturbed linear plants (gain, poles, delay of
+    ``[perturbations]``), at ``k_nl = 1`` and at ``k_nl(e_max)``; the gain margin is the
+    largest uniform extra plant gain (to 0.01) at which every sampled plant stays stable."""
+    from .scenarios import draw_scenarios
+
+    scen = draw_scenarios(cfg, n, seed)
+    v = scen.values
+    gain = v["gain"] * np.maximum(v["gain_extend"], v["gain_retract"])
+    Ap = scen.Ap if scen.Ap is not None else np.asarray(cfg.plant.Ap, np.float64)
+    Bp = scen.Bp if scen.Bp is not None else np.reshape(cfg.plant.Bp, (-1, 1))
+    Cp = scen.Cp if scen.Cp is not None else np.reshape(cfg.plant.Cp, (1, -1))
+    delay = v["delay"].astype(int)
+    frac = lambda g, scale=1.0: float(np.mean(perturbed_loop_stable(d, Ap, Bp, Cp, gain * scale, delay, g=g)))  # noqa: E731
+    lo, hi = 0.0, 1.0
+    if frac(1.0, 1.0) == 1.0:
+        lo, hi = 1.0, 2.0
+        while frac(1.0, hi) == 1.0 and hi < 1e3:
+            lo, hi = hi, 2 * hi
+        while hi - lo > 0.005:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if frac(1.0, mid) == 1.0 else (lo, mid)
+    return {"n_plants": n, "seed": seed, "stable_fraction_at_k_nl_1": frac(1.0),
+            "stable_fraction_at_k_nl_max": frac(knl_max), "gain_margin": round(lo, 2)}
 
 
 def _eigen_list(eig) -> list:
@@ -123,3 +156,20 @@ def _simulate_realtime(cfg: Config, controller: str, dist: list, trajectories: b
             row["u_pwm"] = us.tolist()
         results.append(row)
     return {"controller": controller, "results": results}
+
+
+def montecarlo_params(cfg: Config, controller: str, gains_path: str | None):
+    """Controller parameters for a Monte Carlo run: the config's, or those of ``gains_path``.
+
+    ``gains_path`` is a config file (a tuned.toml, say); its ``nonlinear_gain``,
+    ``mpc.R``, ``mpc.alpha`` and ``observer.poles`` are used with this config's plant,
+    horizons and perturbations.
+    """
+    from .config import load_config
+
+    src = cfg
+    if gains_path is not None:
+        src = load_config(gains_path)
+        if src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np or len(src.observer.poles) != len(cfg.observer.poles):
+            raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")
+    return params_from_config(src, controller=controller)

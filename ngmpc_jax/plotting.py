@@ -34,3 +34,52 @@ def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> Non
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_histograms(path, metrics: dict, names, title: str) -> None:
+    """One histogram per metric (all scenario-distance pairs with finite values)."""
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3))
+    for ax, name in zip(np.atleast_1d(axes), names):
+        x = np.asarray(metrics[name]).ravel()
+        x = x[np.isfinite(x)]
+        ax.hist(x, bins=50, color="tab:blue", alpha=0.8)
+        ax.set_title(name, fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_envelope(path, envelope: dict, title: str) -> None:
+    """Median and p5-p95 band of the step responses, one colour per distance."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    t_end = 0.0
+    for r, (t, p5, p50, p95) in sorted(envelope.items()):
+        line, = ax.plot(t, p50, label=f"{r:g} mm (median)")
+        ax.fill_between(t, p5, p95, color=line.get_color(), alpha=0.25, lw=0)
+        ax.axhline(r, color=line.get_color(), lw=0.6, ls="--")
+        inside = np.nonzero(np.abs(p95 - r) > 0.02 * r)[0]
+        t_end = max(t_end, t[inside[-1]] if inside.size else 0.0)
+    ax.set_xlim(0, max(2.0, min(t[-1], 2.0 * t_end + 0.5)))
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position y [mm]")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_failures(path, failures: dict, n: int, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3))
+    names = list(failures)
+    ax.bar(names, [failures[k] for k in names], color="tab:red")
+    ax.set_ylabel(f"scenarios (of {n})")
+    ax.set_title(title)
+    ax.tick_params(axis="x", labelsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -76,3 +76,46 @@ def closed_loop_numpy(Ap, Bp, Cp, K_mpc, K_obs, r, steps, k, e_max, u_min=-255.0
         u_prev = u
         ys[t], us[t] = y, u
     return ys, us
+
+
+def perturbed_plant_numpy(Ap, Bp, Cp, u_seq, *, gain=1.0, gain_extend=1.0, gain_retract=1.0,
+                          deadzone_extend=0.0, deadzone_retract=0.0, delay=0, stiction=0.0, coulomb=0.0,
+                          pwm_quantise=False, end_stops=False, stroke_mm=200.0):
+    """The perturbed plant of ngmpc_jax.perturbations as a plain loop in the original coordinates
+    ``xp`` with an output offset ``c`` (``y = Cp xp + c``). When the rod holds (stiction) or hits an
+    end stop it is put at rest: ``xp`` becomes the plant's steady state for the present drive and
+    ``c`` keeps ``y`` where the rod is. Returns the rod positions y(k), k = 0..T-1."""
+    n = Ap.shape[0]
+    xp = np.zeros(n)
+    c = 0.0
+    hist = [0.0] * (delay + 1)
+    ys = []
+    Bv, Cv = Bp.ravel(), Cp.ravel()
+    rest = lambda u: np.linalg.solve(np.eye(n) - Ap, Bv * u)  # noqa: E731
+    for u in u_seq:
+        y = float(Cv @ xp) + c
+        ys.append(y)
+        if pwm_quantise:
+            u = float(np.round(u))
+        hist = [u] + hist[:-1]
+        u = hist[delay]
+        if u > deadzone_extend:
+            u = u - deadzone_extend
+        elif u < -deadzone_retract:
+            u = u + deadzone_retract
+        else:
+            u = 0.0
+        u = u * gain * (gain_extend if u > 0 else gain_retract)
+        stuck = abs(u) < stiction
+        u = np.sign(u) * max(abs(u) - coulomb, 0.0)
+        if stuck:
+            xp = rest(u)
+            c = y - float(Cv @ xp)
+            continue
+        xp = Ap @ xp + Bv * u
+        y_next = float(Cv @ xp) + c
+        # (1e-9 mm of slack: rest() carries round-off that must not count as a new hit)
+        if end_stops and (y_next < -1e-9 or y_next > stroke_mm + 1e-9):
+            xp = rest(u)
+            c = min(max(y_next, 0.0), stroke_mm) - float(Cv @ xp)
+    return np.array(ys)

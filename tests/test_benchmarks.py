@@ -34,3 +34,8 @@ def test_realtime_benchmark_smoke():
     out = bench("realtime", "--steps", 300)
     assert out["steps"] == 300 and 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"]
     assert 0 < out["qp_fraction"] < 1
+
+
+def test_montecarlo_benchmark_smoke():
+    out = bench("montecarlo", "--n", 40, "--steps", 50, "--chunk", 16)
+    assert out["n_scenarios"] == 40 and out["steps"] == 50 and out["scenarios_per_s"] > 0

@@ -1,0 +1,122 @@
+"""Scenario sets: distances x perturbation samples (x parameter sets), all from one seed.
+
+Perturbation values are drawn with NumPy's ``Generator`` from
+``SeedSequence([seed, family_index])``, one stream per family, for all ``n``
+scenarios at once. Scenario ``i`` is the same whatever the chunk size, the batch
+layout or the device count. Its measurement-noise stream is the threefry key
+``(seed, i)``, folded with the sample index inside the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .config import PERTURBATION_FAMILIES, Config, Distribution
+
+__all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "draw"]
+
+
+@dataclasses.dataclass
+class ScenarioSet:
+    """``n`` perturbed plants. ``values[family]`` has shape ``(n,)``; plant matrices
+    ``Ap (n, k, k)``, ``Bp (n, k, 1)``, ``Cp (n, 1, k)`` are set only if poles move."""
+
+    seed: int
+    n: int
+    values: dict
+    plant_max_pole: np.ndarray
+    Ap: np.ndarray | None = None
+    Bp: np.ndarray | None = None
+    Cp: np.ndarray | None = None
+
+    def slice(self, start: int, stop: int) -> "ScenarioSet":
+        cut = (lambda x: None if x is None else x[start:stop])
+        return ScenarioSet(self.seed, stop - start, {k: v[start:stop] for k, v in self.values.items()},
+                           self.plant_max_pole[start:stop], cut(self.Ap), cut(self.Bp), cut(self.Cp))
+
+
+def draw(dist: Distribution, rng: np.random.Generator, n: int, lower: float, integer: bool) -> np.ndarray:
+    """``n`` draws; continuous draws are clipped to the family's lower bound."""
+    if dist.dist == "fixed":
+        out = np.full(n, dist.value)
+    elif dist.dist == "uniform":
+        if integer:
+            out = rng.integers(int(dist.low), int(dist.high) + 1, n).astype(np.float64)
+        else:
+            out = rng.uniform(dist.low, dist.high, n)
+    elif dist.dist == "normal":
+        out = rng.normal(dist.mean, dist.std, n)
+    elif dist.dist == "lognormal":
+        out = rng.lognormal(dist.mean, dist.sigma, n)
+    else:
+        out = rng.choice(np.asarray(dist.values, np.float64), size=n, p=np.asarray(dist.p))
+    return np.maximum(out, lower) if np.isfinite(lower) else out
+
+
+def draw_scenarios(cfg: Config, n: int, seed: int) -> ScenarioSet:
+    """Draw ``n`` perturbed plants from ``cfg.perturbations`` with ``seed``."""
+    from .perturbations import displace_poles
+
+    pc = cfg.perturbations
+    values = {}
+    for i, (name, (_, lower, integer, _)) in enumerate(PERTURBATION_FAMILIES.items()):
+        if name == "pole_shift":
+            continue
+        rng = np.random.default_rng(np.random.SeedSequence([seed, i]))
+        values[name] = draw(pc.get(name), rng, n, lower, integer)
+    k = cfg.plant.n
+    shift = pc.get("pole_shift")
+    Ap = Bp = Cp = None
+    if shift.is_fixed and shift.value == 0.0:
+        poles = np.linalg.eigvals(np.asarray(cfg.plant.Ap))
+        max_pole = np.full(n, float(np.max(np.abs(poles))))
+        values["pole_shift"] = np.zeros(n)
+    else:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, list(PERTURBATION_FAMILIES).index("pole_shift")]))
+        shifts = np.stack([draw(shift, rng, n, -np.inf, False) for _ in range(k)], axis=1)
+        Ap, Bp, Cp, max_pole = displace_poles(cfg.plant.Ap, np.reshape(cfg.plant.Bp, (-1, 1)),
+                                              np.reshape(cfg.plant.Cp, (1, -1)), shifts)
+        values["pole_shift"] = shifts[:, -1]  # the dominant (largest) pole's shift, for reports
+    return ScenarioSet(seed, n, values, max_pole, Ap, Bp, Cp)
+
+
+def perturbation_static(cfg: Config, scen: ScenarioSet):
+    """Switch on exactly the families that vary or differ from nominal."""
+    from .perturbations import PerturbationStatic
+
+    v = scen.values
+
+    def on(name, nominal):
+        return bool(np.any(v[name] != nominal))
+
+    return PerturbationStatic(
+        max_delay=int(np.max(v["delay"])) if scen.n else 0,
+        pwm_quantise=cfg.perturbations.pwm_quantise,
+        deadzone=on("deadzone_extend", 0.0) or on("deadzone_retract", 0.0),
+        gain=on("gain", 1.0) or on("gain_extend", 1.0) or on("gain_retract", 1.0),
+        friction=on("stiction", 0.0) or on("coulomb", 0.0),
+        end_stops=cfg.perturbations.end_stops,
+        stroke_mm=cfg.plant.stroke_mm,
+        encoder=on("encoder_mm", 0.0),
+        noise=on("noise_std_mm", 0.0),
+    )
+
+
+def perturbation_arrays(scen: ScenarioSet, offset: int):
+    """The :class:`~ngmpc_jax.perturbations.Perturbation` of a (chunk of a) scenario set.
+
+    ``offset`` is the index of the chunk's first scenario in the whole set (noise keys).
+    """
+    import jax.numpy as jnp
+
+    from .perturbations import Perturbation
+
+    v = scen.values
+    idx = np.arange(offset, offset + scen.n, dtype=np.uint64)
+    keys = np.stack([np.full(scen.n, scen.seed & 0xFFFFFFFF, np.uint64), idx & 0xFFFFFFFF], axis=1)
+    f = lambda name: jnp.asarray(v[name], jnp.float64)  # noqa: E731
+    return Perturbation(f("gain"), f("gain_extend"), f("gain_retract"), f("deadzone_extend"),
+                        f("deadzone_retract"), jnp.asarray(v["delay"], jnp.int32), f("stiction"),
+                        f("coulomb"), f("encoder_mm"), f("noise_std_mm"), jnp.asarray(keys, jnp.uint32))
