@@ -9,7 +9,7 @@ fused elementwise loop over the batch instead of small batched matrix products.
 
 from __future__ import annotations
 
-__all__ = ["matvec", "dot", "to_tuple"]
+__all__ = ["matvec", "dot", "to_tuple", "split"]
 
 
 def dot(row, x):
@@ -21,8 +21,19 @@ def dot(row, x):
 
 
 def matvec(M, x):
-    """``M @ x`` as a tuple, for an ``(m, n)`` array ``M`` and an ``n``-tuple ``x``."""
-    return tuple(dot(M[i], x) for i in range(M.shape[0]))
+    """``M @ x`` as a tuple, for an ``(m, n)`` array (or nested tuple) ``M`` and an ``n``-tuple ``x``."""
+    return tuple(dot(M[i], x) for i in range(len(M)))
+
+
+def split(M):
+    """A 1-D or 2-D array as (nested) tuples of scalars.
+
+    Done once, outside the scan: under ``vmap`` with one matrix per scenario, every entry
+    becomes its own contiguous ``(B,)`` array instead of a strided slice read at every step.
+    """
+    if M.ndim == 1:
+        return tuple(M[i] for i in range(M.shape[0]))
+    return tuple(split(M[i]) for i in range(M.shape[0]))
 
 
 def to_tuple(v):

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 
 from . import metrics as _m
 from . import sharding
+from ._soa import split
 from .controller import controller_init, controller_step
 from .design import Params, Static, make_design
 from .model import Plant, plant_init, plant_output
@@ -79,10 +80,10 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
     pdt = _plant_dtype(dtype)
-    pl = _cast(plant, pdt)
+    pl = Plant(*(split(x) for x in _cast(plant, pdt)))
     pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(pdt) for f in _FLOAT_FIELDS})
     r = jnp.asarray(r, dtype)
-    n = pl.Ap.shape[0]
+    n = len(pl.Ap)
     ss = _m.ss_window_samples(Ts, steps)
 
     def body(carry, k):

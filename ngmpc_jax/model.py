@@ -149,5 +149,5 @@ def plant_step(plant: Plant, state: PlantState, u) -> PlantState:
     """Advance one sample with ``u(k)`` applied over ``[k Ts, (k+1) Ts)`` (eqs. 2, 4, 7)."""
     du = u - state.u_prev
     Ax = matvec(plant.Ap, state.dxp)
-    dxp = tuple(Ax[i] + plant.Bp[i, 0] * du for i in range(len(Ax)))
+    dxp = tuple(Ax[i] + plant.Bp[i][0] * du for i in range(len(Ax)))
     return PlantState(dxp, state.y + dot(plant.Cp[0], dxp), u)
