@@ -38,3 +38,11 @@ def machine() -> dict:
         "jax": jax.__version__,
         "python": platform.python_version(),
     }
+
+
+def emit(out: dict, as_json: bool, text: str) -> int:
+    """Print one JSON line (``--json``) or the readable ``text``; return the exit code 0."""
+    import json
+
+    print(json.dumps(out) if as_json else text)
+    return 0

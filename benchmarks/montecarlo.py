@@ -13,11 +13,10 @@ scenario-steps/s.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
-from ._common import force_host_devices, machine
+from ._common import emit, force_host_devices, machine
 
 
 def main(argv=None) -> int:
@@ -56,13 +55,9 @@ def main(argv=None) -> int:
         "failure_rate": s["failure_rate"],
         **machine(),
     }
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"montecarlo: {args.n} scenarios x {args.steps} steps in {wall:.1f} s on {out['devices']} device(s) "
-              f"({out['scenarios_per_s']:.3g} scenarios/s, {out['scenario_steps_per_s']:.3g} scenario-steps/s; "
-              f"failure rate {100 * s['failure_rate']:.2f} %)")
-    return 0
+    return emit(out, args.json, f"montecarlo: {args.n} scenarios x {args.steps} steps in {wall:.1f} s on {out['devices']} device(s) "
+          f"({out['scenarios_per_s']:.3g} scenarios/s, {out['scenario_steps_per_s']:.3g} scenario-steps/s; "
+          f"failure rate {100 * s['failure_rate']:.2f} %)")
 
 
 if __name__ == "__main__":

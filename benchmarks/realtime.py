@@ -11,13 +11,12 @@ and max in microseconds, and the fraction of samples that solved a QP.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
 import numpy as np
 
-from ._common import machine
+from ._common import emit, machine
 
 
 def main(argv=None) -> int:
@@ -59,13 +58,9 @@ def main(argv=None) -> int:
         "qp_fraction": ctl.qp_solves / args.steps,
         **machine(),
     }
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"realtime step: p50 {out['p50_us']:.1f} us, p99 {out['p99_us']:.1f} us, max {out['max_us']:.0f} us "
-              f"over {args.steps} steps (QP solved on {100 * out['qp_fraction']:.1f} % of samples, "
-              f"n_constrained={args.n_constrained})")
-    return 0
+    return emit(out, args.json, f"realtime step: p50 {out['p50_us']:.1f} us, p99 {out['p99_us']:.1f} us, max {out['max_us']:.0f} us "
+          f"over {args.steps} steps (QP solved on {100 * out['qp_fraction']:.1f} % of samples, "
+          f"n_constrained={args.n_constrained})")
 
 
 if __name__ == "__main__":

@@ -11,11 +11,10 @@ device; on a CPU that means one forced host device per core.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
-from ._common import force_host_devices, machine, median_time
+from ._common import emit, force_host_devices, machine, median_time
 
 
 def main(argv=None) -> int:
@@ -64,13 +63,9 @@ def main(argv=None) -> int:
         "times_s": times,
         **machine(),
     }
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"rollout: {out['scenario_steps_per_s']:.3g} scenario-steps/s "
-              f"(B={args.batch}, T={args.steps}, {out['devices']} devices, {args.dtype}, "
-              f"n_constrained={args.n_constrained}; median of {args.repeats}: {med:.3f} s; first call {compile_s:.2f} s)")
-    return 0
+    return emit(out, args.json, f"rollout: {out['scenario_steps_per_s']:.3g} scenario-steps/s "
+          f"(B={args.batch}, T={args.steps}, {out['devices']} devices, {args.dtype}, "
+          f"n_constrained={args.n_constrained}; median of {args.repeats}: {med:.3f} s; first call {compile_s:.2f} s)")
 
 
 if __name__ == "__main__":
