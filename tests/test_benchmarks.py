@@ -39,3 +39,22 @@ def test_realtime_benchmark_smoke():
 def test_montecarlo_benchmark_smoke():
     out = bench("montecarlo", "--n", 40, "--steps", 50, "--chunk", 16)
     assert out["n_scenarios"] == 40 and out["steps"] == 50 and out["scenarios_per_s"] > 0
+
+
+def test_montecarlo_batch_script(tmp_path):
+    cfgs = tmp_path / "cfgs"
+    cfgs.mkdir()
+    text = (ROOT / "configs" / "paper.toml").read_text()
+    (cfgs / "nominal.toml").write_text(text)
+    (cfgs / "heavy.toml").write_text(text.replace('gain = {dist = "uniform", low = 0.75, high = 1.15}',
+                                                  'gain = {dist = "uniform", low = 0.5, high = 0.7}'))
+    (cfgs / "broken.toml").write_text(text.replace("R = 0.1 ", "R = -0.1 "))
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "scripts/montecarlo_batch.py", str(cfgs), "--n", "20", "--out", str(out),
+                        "--controllers", "cmpc"], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env={**__import__("os").environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+    assert p.returncode == 2  # broken.toml is reported and skipped
+    assert "broken.toml" in p.stderr and "mpc.R" in p.stderr
+    rows = (out / "comparison.csv").read_text().splitlines()
+    assert rows[0].startswith("config,controller") and len(rows) == 3
+    assert (out / "heavy" / "cmpc" / "summary.json").exists()
