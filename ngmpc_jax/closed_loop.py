@@ -126,7 +126,12 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     f64 = jnp.float64
     params = Params(*(jnp.asarray(x, f64) for x in params))
     plant = Plant(*(jnp.asarray(x, f64) for x in plant))
-    design_plant = plant if design_plant is None else Plant(*(jnp.asarray(x, f64) for x in design_plant))
+    if design_plant is None:
+        if plant.Ap.ndim == 3:
+            raise ValueError("design_plant (the nominal model) is required when plant is batched")
+        design_plant = plant
+    else:
+        design_plant = Plant(*(jnp.asarray(x, f64) for x in design_plant))
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     B = distances_mm.shape[0]
     if perturbation is None:
@@ -144,9 +149,12 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     # Shard the scenario axis over the devices (padded to a multiple of their count).
     n_pad = (-B) % n_dev
     mesh = sharding.batch_mesh(devices)
-    args = sharding.pad_batch((params, distances_mm, plant, perturbation), B, n_pad)
-    args = sharding.shard_batch(args, mesh, B + n_pad)
-    out = run(args[0], args[1], args[2], args[3], design_plant)
+    batched = {"distances": distances_mm, "perturbation": perturbation}
+    shared = {"design_plant": design_plant}
+    (batched if params_batched(params) else shared)["params"] = params
+    (batched if plant.Ap.ndim == 3 else shared)["plant"] = plant
+    args = {**sharding.shard_batch(sharding.pad_batch(batched, n_pad), mesh), **sharding.replicate(shared, mesh)}
+    out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"])
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
 
 

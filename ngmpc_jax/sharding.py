@@ -2,7 +2,8 @@
 
 The rollout is elementwise across scenarios, so sharding the leading (batch)
 axis over a one-dimensional mesh of every device needs no communication: each
-device runs its slice of the scan. A batch that does not divide by the device
+device runs its slice of the scan. The caller says which inputs are batched:
+a shape cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that does not divide by the device
 count is padded with copies of its last scenario and the padding is cut off
 afterwards, so results do not depend on the device count.
 
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch"]
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -29,28 +30,18 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(devs.reshape(-1), ("batch",))
 
 
-def pad_batch(tree, n_total: int, n_pad: int):
-    """Pad every leaf with a leading axis of size ``n_total`` by ``n_pad`` copies of its last row."""
+def pad_batch(tree, n_pad: int):
+    """Pad every leaf of ``tree`` (all batched along axis 0) with ``n_pad`` copies of its last row."""
     if n_pad == 0:
         return tree
-
-    def pad(x):
-        x = jnp.asarray(x)
-        if x.ndim == 0 or x.shape[0] != n_total:
-            return x
-        return jnp.concatenate([x, jnp.repeat(x[-1:], n_pad, axis=0)], axis=0)
-
-    return jax.tree.map(pad, tree)
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n_pad, axis=0)], axis=0), tree)
 
 
-def shard_batch(tree, mesh: Mesh, batch_size: int):
-    """Place leaves with a leading axis of ``batch_size`` sharded over ``mesh``; replicate the rest."""
-    sharded = NamedSharding(mesh, PartitionSpec("batch"))
-    replicated = NamedSharding(mesh, PartitionSpec())
+def shard_batch(tree, mesh: Mesh):
+    """Place every leaf of ``tree`` (all batched along axis 0) sharded over ``mesh``."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
 
-    def put(x):
-        x = jnp.asarray(x)
-        spec = sharded if (x.ndim >= 1 and x.shape[0] == batch_size) else replicated
-        return jax.device_put(x, spec)
 
-    return jax.tree.map(put, tree)
+def replicate(tree, mesh: Mesh):
+    """Place every leaf of ``tree`` whole on every device of ``mesh``."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

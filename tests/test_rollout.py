@@ -129,3 +129,23 @@ def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
     check_grads(loss, (12.0, 0.1, 0.1), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
     g = jax.grad(loss, argnums=(0, 1, 2))(12.0, 0.1, 0.1)
     assert all(np.isfinite(float(x)) and float(x) != 0.0 for x in g)
+
+
+def test_results_do_not_depend_on_the_device_count(tmp_path):
+    """Regression: a batch of 3 on 2 devices (padding; B equals the plant's dimension 3)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from .conftest import PAPER, ROOT
+
+    outs = []
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--json",
+                            "--set", "experiment.duration_s=3", "--set", "mpc.n_constrained=3"],
+                           capture_output=True, text=True, env=env, cwd=ROOT)
+        assert p.returncode == 0, p.stderr
+        outs.append(json.loads(p.stdout))
+    assert outs[0] == outs[1]
