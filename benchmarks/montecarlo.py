@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.montecarlo", description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--chunk", type=int, default=262144)
+    ap.add_argument("--chunk", type=int, default=16384)
     ap.add_argument("--devices", type=int, default=None)
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--json", action="store_true")

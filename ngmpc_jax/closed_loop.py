@@ -76,7 +76,8 @@ def _plant_dtype(dtype):
 
 
 def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: Plant, *, static: Static,
-            steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic):
+            steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic,
+            smooth: bool):
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
     pdt = _plant_dtype(dtype)
@@ -85,16 +86,17 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
     r = jnp.asarray(r, dtype)
     n = len(pl.Ap)
     ss = _m.ss_window_samples(Ts, steps)
+    inv_q = jnp.where(pert.encoder_mm > 0, 1.0 / jnp.where(pert.encoder_mm > 0, pert.encoder_mm, 1.0), 0.0)
 
     def body(carry, k):
         xp, cs, mc = carry
         y_rod = plant_output(pl, xp.plant)
-        y = perturbed_measure(pert, pstatic, y_rod, k).astype(dtype)
+        y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
         cs, (u, du) = controller_step(design, p, static, cs, y, r)
         xp = perturbed_step(pl, pert, pstatic, xp, u.astype(pdt))
         # Metrics are of the rod's true position, not of the noisy measurement.
         y_true = y_rod.astype(dtype)
-        mc = _m.metrics_update(mc, y_true, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
+        mc = _m.metrics_update(mc, y_true, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss, smooth=smooth)
         return (xp, cs, mc), ((y_true, u) if trajectories else None)
 
     init = (perturbed_init(plant_init(n, pdt), pstatic), controller_init(n + 1, dtype), _m.metrics_init(dtype))
@@ -108,7 +110,7 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
             static: Static, steps: int, Ts: float, band: float = 0.02,
             dtype: str = "float64", trajectories: bool = False, devices=None,
             perturbation: Perturbation | None = None,
-            perturbation_static: PerturbationStatic | None = None) -> RolloutResult:
+            perturbation_static: PerturbationStatic | None = None, smooth: bool = True) -> RolloutResult:
     """Run ``B = len(distances_mm)`` closed-loop step responses. See the module docstring.
 
     ``devices`` (default: all of ``jax.devices()``) share the scenario axis;
@@ -117,7 +119,8 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with
     displaced poles); ``perturbation`` (each leaf ``(B,)``, see
     :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the plant
-    step. Metrics are computed on the rod's true position.
+    step. Metrics are computed on the rod's true position. ``smooth=False`` skips the
+    smooth surrogates (left at zero), which cost transcendentals per sample.
 
     Inputs are canonicalised to float64 arrays here, so that Python floats,
     NumPy scalars and JAX arrays all hit the same compiled program; the
@@ -142,7 +145,7 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
         raise ValueError("perturbation_static is required with perturbation")
     run = functools.partial(rollout_jit, static=static, steps=int(steps), Ts=float(Ts), band=float(band),
                             dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories),
-                            pstatic=perturbation_static)
+                            pstatic=perturbation_static, smooth=bool(smooth))
     n_dev = len(jax.devices()) if devices is None else len(devices)
     if n_dev == 1 or _is_tracer(distances_mm, params):
         return run(params, distances_mm, plant, perturbation, design_plant)
@@ -163,14 +166,15 @@ def _is_tracer(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories", "pstatic"))
+@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories", "pstatic",
+                                             "smooth"))
 def rollout_jit(params: Params, distances_mm, plant: Plant, perturbation: Perturbation, design_plant: Plant, *,
                 static: Static, steps: int, Ts: float, band: float,
-                dtype: str, trajectories: bool, pstatic: PerturbationStatic) -> RolloutResult:
+                dtype: str, trajectories: bool, pstatic: PerturbationStatic, smooth: bool) -> RolloutResult:
     """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
     p_axis = 0 if params_batched(params) else None
     plant_axis = 0 if plant.Ap.ndim == 3 else None
     fn = functools.partial(_single, design_plant=design_plant, static=static,
                            steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories, pstatic=pstatic)
+                           trajectories=trajectories, pstatic=pstatic, smooth=smooth)
     return jax.vmap(fn, in_axes=(p_axis, 0, plant_axis, 0))(params, distances_mm, plant, perturbation)

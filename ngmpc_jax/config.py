@@ -174,7 +174,7 @@ class PerturbationsConfig:
 @dataclasses.dataclass(frozen=True)
 class MonteCarloConfig:
     overshoot_limit_pct: float = 10.0
-    chunk_size: int = 65536
+    chunk_size: int = 16384
     envelope_scenarios: int = 256
     dtype: str = "float32"
 

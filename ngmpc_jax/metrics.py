@@ -108,8 +108,11 @@ def _crossing(t_found, level, y_prev, y, k, Ts):
 
 
 def metrics_update(c: MetricsCarry, y, u, du, r, *, Ts: float, band: float,
-                   steps: int, ss_samples: int) -> MetricsCarry:
-    """Fold sample ``k = c.k`` with output ``y``, input ``u`` and increment ``du`` into the carry."""
+                   steps: int, ss_samples: int, smooth: bool = True) -> MetricsCarry:
+    """Fold sample ``k = c.k`` with output ``y``, input ``u`` and increment ``du`` into the carry.
+
+    ``smooth=False`` leaves the smooth surrogates at zero (they cost transcendentals per sample).
+    """
     dt = jnp.asarray(Ts, y.dtype)
     k = c.k
     kf = k.astype(y.dtype)
@@ -117,6 +120,18 @@ def metrics_update(c: MetricsCarry, y, u, du, r, *, Ts: float, band: float,
     rel = err / r
     outside = jnp.abs(err) > band * r
     in_ss = k >= steps - ss_samples
+    exact = dict(
+        k=k + 1,
+        y_prev=y,
+        t10=_crossing(c.t10, 0.1 * r, c.y_prev, y, kf, dt),
+        t90=_crossing(c.t90, 0.9 * r, c.y_prev, y, kf, dt),
+        last_outside=jnp.where(outside, k, c.last_outside),
+        y_max=jnp.maximum(c.y_max, y),
+        ess_sum=c.ess_sum + jnp.where(in_ss, jnp.abs(err), 0.0),
+        u_absmax=jnp.maximum(c.u_absmax, jnp.abs(u)),
+    )
+    if not smooth:
+        return c._replace(**exact)
     tau = _SOFT_TAU_PCT
     v = rel * (100.0 / tau)
     new_max = jnp.maximum(c.lse_max, v)

@@ -34,12 +34,14 @@ from __future__ import annotations
 from . import _x64  # noqa: F401  (float64 on)
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._soa import dot
 from .model import Plant, PlantState, plant_step
 
 __all__ = [
@@ -52,6 +54,8 @@ __all__ = [
     "perturbed_step",
     "displace_poles",
     "gaussian_noise",
+    "companion_step",
+    "is_companion",
     "FAMILIES",
 ]
 
@@ -89,6 +93,7 @@ class PerturbationStatic:
     stroke_mm: float = 200.0
     encoder: bool = False
     noise: bool = False
+    companion: bool = False  # Ap is companion form with Bp = e_n (as displace_poles makes it)
 
 
 def nominal_perturbation(dtype=jnp.float64) -> Perturbation:
@@ -108,11 +113,16 @@ def perturbed_init(base: PlantState, ps: PerturbationStatic) -> PerturbedState:
     return PerturbedState(base, tuple(z for _ in range(ps.max_delay)))
 
 
-def perturbed_measure(pert: Perturbation, ps: PerturbationStatic, y, k):
-    """What the controller measures at sample ``k`` when the rod is at ``y``."""
+def perturbed_measure(pert: Perturbation, ps: PerturbationStatic, y, k, inv_q=None):
+    """What the controller measures at sample ``k`` when the rod is at ``y``.
+
+    ``inv_q`` (``1 / encoder_mm``, or 0 for none) may be passed precomputed to spare a division.
+    """
     if ps.encoder:
         q = pert.encoder_mm
-        y = jnp.where(q > 0, jnp.round(y / jnp.where(q > 0, q, 1.0)) * q, y)
+        if inv_q is None:
+            inv_q = jnp.where(q > 0, 1.0 / jnp.where(q > 0, q, 1.0), 0.0)
+        y = jnp.where(q > 0, jnp.round(y * inv_q) * q, y)
     if ps.noise:
         y = y + pert.noise_std_mm * gaussian_noise(pert.noise_key, k).astype(y.dtype)
     return y
@@ -129,24 +139,34 @@ def gaussian_noise(key, k):
     """Standard normal number for sample ``k`` of the scenario with ``key = (seed, index)``.
 
     A counter-based generator, so the stream depends only on (seed, scenario, k):
-    two 24-bit uniforms ``u1, u2`` in (0, 1) from the PCG hash of the counters
-    ``h(h(seed ^ h(index)) ^ (2k))`` and ``... ^ (2k + 1)``, turned into a normal by
-    Box-Muller, ``sqrt(-2 ln u1) cos(2 pi u2)``, in float32. It costs a few integer operations
+    the PCG hash ``h(h(seed ^ h(index)) ^ k)`` split into two 16-bit uniforms
+    ``u1, u2`` in (0, 1), turned into a normal by Box-Muller,
+    ``sqrt(-2 ln u1) cos(2 pi u2)``, in float32. It costs a few integer operations
     per sample instead of a threefry block (tests check it against a NumPy
     transcription and its moments).
     """
     key = jnp.asarray(key, jnp.uint32)
     base = _pcg_hash(key[0] ^ _pcg_hash(key[1]))
-    k2 = jnp.asarray(k).astype(jnp.uint32) * jnp.uint32(2)
-    h1 = _pcg_hash(base ^ k2)
-    h2 = _pcg_hash(base ^ (k2 + jnp.uint32(1)))
-    # 24-bit uniforms in (0, 1) and a float32 transform: noise needs no more, and float32
-    # transcendentals vectorise twice as wide.
+    h = _pcg_hash(base ^ jnp.asarray(k).astype(jnp.uint32))
+    # Two 16-bit uniforms in (0, 1) from one hash and a float32 transform: u1 >= 2^-17
+    # still allows tails to 4.85 sigma, and float32 transcendentals vectorise twice as wide.
     f32 = jnp.float32
-    scale = f32(1.0 / 16777216.0)
-    u1 = ((h1 >> jnp.uint32(8)).astype(f32) + f32(0.5)) * scale
-    u2 = ((h2 >> jnp.uint32(8)).astype(f32) + f32(0.5)) * scale
-    return jnp.sqrt(f32(-2.0) * jnp.log(u1)) * jnp.cos(f32(2.0 * np.pi) * u2)
+    scale = f32(1.0 / 65536.0)
+    u1 = ((h >> jnp.uint32(16)).astype(f32) + f32(0.5)) * scale
+    u2 = ((h & jnp.uint32(0xFFFF)).astype(f32) + f32(0.5)) * scale
+    return jnp.sqrt(f32(-2.0) * jnp.log(u1)) * _cos_2pi(u2)
+
+
+def _cos_2pi(u):
+    """``cos(2 pi u)`` for ``u`` in (0, 1) as ``-cos(x)``, ``x = 2 pi u - pi``, by its Taylor
+    series to ``x^16`` (error below 5e-6 on [-pi, pi]). A polynomial vectorises where the
+    library cosine may not; the tests check it against ``numpy.cos``."""
+    x = u * jnp.float32(2.0 * np.pi) - jnp.float32(np.pi)
+    x2 = x * x
+    acc = jnp.float32(1.0 / math.factorial(16))
+    for n in range(14, -1, -2):
+        acc = acc * x2 * (-1) + jnp.float32(1.0 / math.factorial(n))
+    return -acc
 
 
 def _drive(pert: Perturbation, ps: PerturbationStatic, u):
@@ -177,7 +197,7 @@ def perturbed_step(plant: Plant, pert: Perturbation, ps: PerturbationStatic, s: 
         u = applied
     drive, stuck = _drive(pert, ps, u)
     base = s.plant
-    nxt = plant_step(plant, base, drive)
+    nxt = companion_step(plant, base, drive) if ps.companion else plant_step(plant, base, drive)
     dxp, y = nxt.dxp, nxt.y
     if stuck is not None:
         # The rod holds: no motion this sample, and it starts again from rest.
@@ -188,6 +208,30 @@ def perturbed_step(plant: Plant, pert: Perturbation, ps: PerturbationStatic, s: 
         y = jnp.clip(y, 0.0, ps.stroke_mm)
         dxp = tuple(jnp.where(hit, 0.0, x) for x in dxp)
     return PerturbedState(PlantState(dxp, y, drive), line)
+
+
+def companion_step(plant: Plant, state: PlantState, u) -> PlantState:
+    """:func:`ngmpc_jax.model.plant_step` for a companion-form ``Ap`` with ``Bp = e_n``.
+
+    Only the last row of ``Ap`` and ``Cp`` are read: the shift rows are structural. With one
+    plant per scenario this reads 2n coefficients per step instead of n^2 + 2n.
+    """
+    du = u - state.u_prev
+    x = state.dxp
+    last = dot(plant.Ap[-1], x) + du
+    dxp = tuple(x[1:]) + (last,)
+    return PlantState(dxp, state.y + dot(plant.Cp[0], dxp), u)
+
+
+def is_companion(Ap, Bp) -> bool:
+    """True if ``Ap`` (or every ``Ap[s]``) is companion form with ``Bp = e_n``."""
+    Ap = np.asarray(Ap, np.float64)
+    Bp = np.asarray(Bp, np.float64)
+    n = Ap.shape[-1]
+    shift = np.eye(n, k=1)[:-1]
+    e_n = np.zeros((n, 1))
+    e_n[-1] = 1.0
+    return bool(np.all(Ap[..., :-1, :] == shift) and np.all(Bp.reshape(Bp.shape[:-2] + (n, 1)) == e_n))
 
 
 def displace_poles(Ap, Bp, Cp, shifts) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -223,9 +267,12 @@ def displace_poles(Ap, Bp, Cp, shifts) -> tuple[np.ndarray, np.ndarray, np.ndarr
     S = shifts.shape[0]
     A_out = np.zeros((S, n, n))
     A_out[:, np.arange(n - 1), np.arange(1, n)] = 1.0
-    for s in range(S):
-        coef = np.real(np.poly(new_poles[s]))  # [1, a1, ..., an]
-        A_out[s, -1, :] = -coef[:0:-1]
+    # monic polynomials prod_i (z - p_i) for all plants at once: [1, a1, ..., an]
+    coef = np.ones((S, 1), np.complex128)
+    for i in range(n):
+        coef = np.concatenate([coef, np.zeros((S, 1))], axis=1) - new_poles[:, i:i + 1] * np.concatenate(
+            [np.zeros((S, 1)), coef], axis=1)
+    A_out[:, -1, :] = -np.real(coef)[:, :0:-1]
     B_out = np.zeros((S, n, 1))
     B_out[:, -1, 0] = 1.0
     C_out = np.broadcast_to(b[::-1].reshape(1, 1, n), (S, 1, n)).copy()

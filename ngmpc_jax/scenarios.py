@@ -84,9 +84,13 @@ def draw_scenarios(cfg: Config, n: int, seed: int) -> ScenarioSet:
 
 def perturbation_static(cfg: Config, scen: ScenarioSet):
     """Switch on exactly the families that vary or differ from nominal."""
-    from .perturbations import PerturbationStatic
+    from .perturbations import PerturbationStatic, is_companion
 
     v = scen.values
+    if scen.Ap is not None:
+        companion = is_companion(scen.Ap, scen.Bp)
+    else:
+        companion = is_companion(np.asarray(cfg.plant.Ap), np.reshape(cfg.plant.Bp, (-1, 1)))
 
     def on(name, nominal):
         return bool(np.any(v[name] != nominal))
@@ -101,6 +105,7 @@ def perturbation_static(cfg: Config, scen: ScenarioSet):
         stroke_mm=cfg.plant.stroke_mm,
         encoder=on("encoder_mm", 0.0),
         noise=on("noise_std_mm", 0.0),
+        companion=companion,
     )
 
 

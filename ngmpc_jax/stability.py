@@ -193,19 +193,12 @@ def perturbed_loop_stable(design, Ap, Bp, Cp, gain, delay, g: float = 1.0):
     Ap = np.broadcast_to(np.asarray(Ap, np.float64), (S,) + np.shape(Ap)[-2:])
     Bp = np.broadcast_to(np.asarray(Bp, np.float64), (S,) + np.shape(Bp)[-2:])
     Cp = np.broadcast_to(np.asarray(Cp, np.float64), (S,) + np.shape(Cp)[-2:])
-    if _companion(Ap, Bp):
+    from .perturbations import is_companion
+
+    if is_companion(Ap, Bp):
         a = np.concatenate([np.ones((S, 1)), -Ap[:, -1, ::-1]], axis=1)
         b = Cp[:, 0, ::-1]
     else:
         a = np.array([np.poly(Ap[s]) for s in range(S)])
         b = np.array([tf_numerator(Ap[s], Bp[s], Cp[s]) for s in range(S)])
     return jury_stable(closed_loop_charpoly(b * gain[:, None], a, n_c, d_c, delay))
-
-
-def _companion(Ap, Bp) -> bool:
-    n = Ap.shape[-1]
-    shift = np.zeros((n - 1, n))
-    shift[np.arange(n - 1), np.arange(1, n)] = 1.0
-    e_n = np.zeros((n, 1))
-    e_n[-1] = 1.0
-    return bool(np.all(Ap[:, :-1, :] == shift) and np.all(Bp == e_n))

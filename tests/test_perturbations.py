@@ -97,8 +97,9 @@ def _pcg_numpy(x):
 def _normals_numpy(seed, index, ks):
     ks = np.asarray(ks, np.uint64)
     base = _pcg_numpy(np.uint64(seed) ^ _pcg_numpy(np.uint64(index)))
-    u1 = ((_pcg_numpy(base ^ (2 * ks)) >> 8).astype(np.float64) + 0.5) / 2**24
-    u2 = ((_pcg_numpy(base ^ (2 * ks + 1)) >> 8).astype(np.float64) + 0.5) / 2**24
+    h = _pcg_numpy(base ^ ks)
+    u1 = ((h >> 16).astype(np.float64) + 0.5) / 2**16
+    u2 = ((h & 0xFFFF).astype(np.float64) + 0.5) / 2**16
     return np.sqrt(-2 * np.log(u1)) * np.cos(2 * np.pi * u2)
 
 
@@ -200,3 +201,10 @@ def test_bad_perturbations_input(capsys, tmp_path, override, field):
     _, err = capsys.readouterr()
     assert rc == 2 and field in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x").exists()
+
+
+def test_noise_cosine_polynomial_against_numpy():
+    from ngmpc_jax.perturbations import _cos_2pi
+    u = np.linspace(1e-6, 1 - 1e-6, 200001).astype(np.float32)
+    got = np.asarray(_cos_2pi(jnp.asarray(u)), np.float64)
+    np.testing.assert_allclose(got, np.cos(2 * np.pi * u.astype(np.float64)), atol=5e-6)

@@ -59,7 +59,7 @@ def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False):
     return rollout(params, jnp.asarray(np.tile(dist, scen.n)), _chunk_plant(cfg, scen, n_dist),
                    plant_from_config(cfg.plant), static=static_from_config(cfg), steps=cfg.steps,
                    Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, dtype=cfg.montecarlo.dtype,
-                   trajectories=trajectories, perturbation=pert, perturbation_static=pstatic)
+                   trajectories=trajectories, perturbation=pert, perturbation_static=pstatic, smooth=False)
 
 
 def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: bool = True) -> MonteCarloResult:
