@@ -70,11 +70,17 @@ def _cmd_montecarlo(args, cfg) -> None:
         raise ConfigError(f"--n must be >= 1, got {args.n}")
     if not 0 <= args.seed < 2**32:
         raise ConfigError(f"--seed must be in [0, 2^32), got {args.seed}")
-    params = montecarlo_params(cfg, args.controller, args.gains)
     if args.distributed:
         import jax
 
-        jax.distributed.initialize()
+        try:
+            jax.distributed.initialize()
+        except Exception as exc:  # noqa: BLE001  (any failure here is the user's set-up)
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"--distributed: jax.distributed.initialize() failed: {msg} "
+                              "(set the coordinator address, process count and id; see the README)") from None
+
+    params = montecarlo_params(cfg, args.controller, args.gains)
     from tuning.montecarlo import FAILURE_REASONS, run_montecarlo, scenarios_csv, summarise
 
     from . import __version__

@@ -137,14 +137,7 @@ def metrics_update(c: MetricsCarry, y, u, du, r, *, Ts: float, band: float,
     new_max = jnp.maximum(c.lse_max, v)
     lse_sum = c.lse_sum * jnp.exp(c.lse_max - new_max) + jnp.exp(v - new_max)
     return MetricsCarry(
-        k=k + 1,
-        y_prev=y,
-        t10=_crossing(c.t10, 0.1 * r, c.y_prev, y, kf, dt),
-        t90=_crossing(c.t90, 0.9 * r, c.y_prev, y, kf, dt),
-        last_outside=jnp.where(outside, k, c.last_outside),
-        y_max=jnp.maximum(c.y_max, y),
-        ess_sum=c.ess_sum + jnp.where(in_ss, jnp.abs(err), 0.0),
-        u_absmax=jnp.maximum(c.u_absmax, jnp.abs(u)),
+        **exact,
         itae=c.itae + kf * dt * jnp.sqrt(rel * rel + _ABS_EPS**2) * dt,
         lse_max=new_max,
         lse_sum=lse_sum,

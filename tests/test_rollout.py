@@ -149,3 +149,13 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
         assert p.returncode == 0, p.stderr
         outs.append(json.loads(p.stdout))
     assert outs[0] == outs[1]
+
+
+def test_smooth_false_keeps_exact_metrics(paper_cfg, paper_design):
+    params = ng.params_from_config(paper_cfg)
+    a = _run(paper_design, params, [50.0, 150.0], steps=600)
+    b = _run(paper_design, params, [50.0, 150.0], steps=600, smooth=False)
+    for name in M.METRIC_NAMES:
+        np.testing.assert_array_equal(np.asarray(getattr(a.metrics, name)), np.asarray(getattr(b.metrics, name)))
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in b.smooth)
+    assert float(jnp.min(a.smooth.itae)) > 0.0
