@@ -270,11 +270,6 @@ def solve_eta(qd: QPData, eta_u, l, h, max_iter: int):
     return eta, s, lam
 
 
-def _solve_eta_fast(qd: QPData, eta_u, l, h, max_iter: int):
-    """``eta`` alone (what the loop needs)."""
-    return _eta(qd, eta_u, l, h, max_iter)
-
-
 def constrained_du(design, static, xs, u_prev):
     """``du(k) = L(0)^T eta`` for the constrained optimum ``eta`` at state ``xs`` (a tuple)."""
     lo, hi = du_bounds(static, u_prev)
@@ -285,7 +280,7 @@ def constrained_du(design, static, xs, u_prev):
     qd = design.qp
     eta_u = -jnp.stack([dot(design.K_eta[i], xs) for i in range(design.K_eta.shape[0])])
     l, h = row_bounds(static, u_prev, eta_u.dtype)
-    eta = _solve_eta_fast(qd, eta_u, l, h, default_iterations(static))
+    eta = _eta(qd, eta_u, l, h, default_iterations(static))
     du = design.L0 @ eta
     # Safeguard: hold the input if anything went non-finite, and never leave the limits.
     return jnp.clip(jnp.where(jnp.isfinite(du), du, 0.0), lo, hi)

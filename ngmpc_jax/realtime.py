@@ -85,6 +85,7 @@ class RealtimeController:
         self.has_rate_limits = du_min is not None or du_max is not None
         self.n_aug = self.A.shape[0]
         self.qp_solves = 0
+        self._G, self._h_rate = self._constant_rows()
         self.reset()
 
     @classmethod
@@ -101,18 +102,24 @@ class RealtimeController:
 
     # -- one sample ---------------------------------------------------------------------------
 
-    def _constraints(self):
-        """``G eta <= h`` for the current ``u(k-1)``."""
+    def _constant_rows(self):
+        """``G`` of ``G eta <= h`` (fixed) and the rate rows' part of ``h`` (fixed)."""
         G = [self.M, -self.M]
-        h = [np.full(len(self.M), self.u_max - self.u_prev), np.full(len(self.M), self.u_prev - self.u_min)]
+        h_rate = []
         if self.has_rate_limits:
             if math.isfinite(self.du_max):
                 G.append(self.Mdu)
-                h.append(np.full(len(self.Mdu), self.du_max))
+                h_rate.append(np.full(len(self.Mdu), self.du_max))
             if math.isfinite(self.du_min):
                 G.append(-self.Mdu)
-                h.append(np.full(len(self.Mdu), -self.du_min))
-        return np.vstack(G), np.concatenate(h)
+                h_rate.append(np.full(len(self.Mdu), -self.du_min))
+        return np.vstack(G), np.concatenate(h_rate) if h_rate else np.zeros(0)
+
+    def _constraints(self):
+        """``G eta <= h`` for the current ``u(k-1)`` (only the amplitude bounds move)."""
+        m = len(self.M)
+        h = np.concatenate([np.full(m, self.u_max - self.u_prev), np.full(m, self.u_prev - self.u_min), self._h_rate])
+        return self._G, h
 
     def step(self, y_mm: float, r_mm: float) -> float:
         """Measurement ``y(k)`` and reference ``r`` in mm -> valve command ``u(k)`` in PWM counts."""
