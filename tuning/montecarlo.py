@@ -44,6 +44,7 @@ class MonteCarloResult:
     envelope: dict           # distance -> (t, p5, p50, p95) arrays, from the first scenarios
     wall_s: float
     devices: int
+    steps: int
 
 
 def _chunk_plant(cfg: Config, scen: ScenarioSet, n_dist: int) -> Plant:
@@ -107,7 +108,8 @@ def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: 
         for j, r in enumerate(dist):
             p5, p50, p95 = np.percentile(ys[:, j], [5, 50, 95], axis=0)
             envelope[float(r)] = (t, p5, p50, p95)
-    return MonteCarloResult(scen, dist, metrics, reasons, envelope, time.perf_counter() - t0, len(jax.devices()))
+    return MonteCarloResult(scen, dist, metrics, reasons, envelope, time.perf_counter() - t0, len(jax.devices()),
+                            cfg.steps)
 
 
 def _stats(x: np.ndarray) -> dict:
@@ -132,8 +134,7 @@ def summarise(res: MonteCarloResult, *, controller: str, config: str, package_ve
         "failures": {k: int(np.sum(res.reasons[k])) for k in FAILURE_REASONS},
         "metrics": {name: _stats(res.metrics[name]) for name in METRIC_NAMES},
         "timing": {"wall_s": res.wall_s,
-                   "scenario_steps_per_s": res.scenarios.n * res.distances_mm.size
-                   * (len(next(iter(res.envelope.values()))[0]) if res.envelope else 0) / max(res.wall_s, 1e-9)},
+                   "scenario_steps_per_s": res.scenarios.n * res.distances_mm.size * res.steps / max(res.wall_s, 1e-9)},
         "provenance": {"config": config, "package_version": package_version,
                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
     }
