@@ -1,0 +1,108 @@
+"""Tunable parameters: the one place where unconstrained numbers become physical ones.
+
+The tuner moves an unconstrained vector ``theta`` (a dict of arrays, one entry per
+tuned parameter); :func:`to_params` maps it into the bounds of a
+:class:`TuningSpace`, and :func:`to_theta` is its inverse:
+
+* ``k``, ``e_max``, ``R``: logarithmic squashing into ``[lo, hi]`` (``lo > 0``),
+  ``x = exp(log lo + (log hi - log lo) sigmoid(theta))``;
+* ``alpha``: ``x = lo + (hi - lo) sigmoid(theta)`` with ``0 <= lo < hi < 1``;
+* ``poles`` (``n+1`` reals): sorted and distinct inside ``(lo, hi)`` with
+  ``-1 < lo < hi < 1``, as cumulative sums of softmax gaps,
+  ``p_i = lo + (hi - lo) sum_{j <= i} g_j`` with gaps
+  ``g = m + (1 - (n+2) m) softmax(theta, 0)`` over ``n+2`` logits (the last fixed at
+  0) and ``m = 1e-4``: every gap is at least ``m (hi - lo)``, so the poles never
+  collide and pole placement stays well conditioned.
+
+Untuned parameters keep the values of the base :class:`ngmpc_jax.Params`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from ngmpc_jax.design import Params
+
+__all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE"]
+
+TUNABLE = ("k", "e_max", "R", "alpha", "poles")
+_LOG = ("k", "e_max", "R")
+_MIN_GAP = 1e-4  # smallest pole spacing, as a fraction of the poles' interval
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningSpace:
+    """Which parameters are tuned, and the bounds of each."""
+
+    tuned: tuple[str, ...] = ("k", "e_max", "R", "alpha", "poles")
+    k: tuple[float, float] = (0.5, 40.0)
+    e_max: tuple[float, float] = (0.01, 5.0)
+    R: tuple[float, float] = (1e-3, 10.0)
+    alpha: tuple[float, float] = (0.0, 0.9)
+    poles: tuple[float, float] = (0.0, 0.95)
+
+    def __post_init__(self):
+        for name in self.tuned:
+            if name not in TUNABLE:
+                raise ValueError(f"tuning.tuned: {name!r} is not tunable (tunable: {', '.join(TUNABLE)})")
+        for name in _LOG:
+            lo, hi = getattr(self, name)
+            if not 0 < lo < hi:
+                raise ValueError(f"tuning.{name} bounds must satisfy 0 < lo < hi, got [{lo}, {hi}]")
+        lo, hi = self.alpha
+        if not 0 <= lo < hi < 1:
+            raise ValueError(f"tuning.alpha bounds must satisfy 0 <= lo < hi < 1, got [{lo}, {hi}]")
+        lo, hi = self.poles
+        if not -1 < lo < hi < 1:
+            raise ValueError(f"tuning.poles bounds must satisfy -1 < lo < hi < 1, got [{lo}, {hi}]")
+
+
+def _logit(p):
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def to_params(theta: dict, base: Params, space: TuningSpace) -> Params:
+    """Physical parameters from the unconstrained ``theta`` (differentiable)."""
+    out = base._asdict()
+    for name in space.tuned:
+        t = theta[name]
+        lo, hi = getattr(space, name)
+        if name in _LOG:
+            out[name] = jnp.exp(jnp.log(lo) + (jnp.log(hi) - jnp.log(lo)) * jax.nn.sigmoid(t))
+        elif name == "alpha":
+            out[name] = lo + (hi - lo) * jax.nn.sigmoid(t)
+        else:
+            logits = jnp.concatenate([t, jnp.zeros(t.shape[:-1] + (1,), t.dtype)], axis=-1)
+            n_gaps = logits.shape[-1]
+            gaps = _MIN_GAP + (1.0 - n_gaps * _MIN_GAP) * jax.nn.softmax(logits, axis=-1)[..., :-1]
+            out[name] = lo + (hi - lo) * jnp.cumsum(gaps, axis=-1)
+    return Params(**out)
+
+
+def to_theta(params: Params, space: TuningSpace) -> dict:
+    """The unconstrained ``theta`` whose :func:`to_params` is ``params`` (values must lie inside the bounds)."""
+    theta = {}
+    for name in space.tuned:
+        x = jnp.asarray(getattr(params, name), jnp.float64)
+        lo, hi = getattr(space, name)
+        if name in _LOG:
+            theta[name] = _logit((jnp.log(x) - jnp.log(lo)) / (jnp.log(hi) - jnp.log(lo)))
+        elif name == "alpha":
+            theta[name] = _logit((x - lo) / (hi - lo))
+        else:
+            x = jnp.sort(x, axis=-1)
+            frac = (x - lo) / (hi - lo)
+            gaps = jnp.diff(frac, axis=-1, prepend=jnp.zeros(frac.shape[:-1] + (1,), frac.dtype))
+            last = 1.0 - frac[..., -1:]
+            n_gaps = gaps.shape[-1] + 1
+            if bool(jnp.any(gaps <= _MIN_GAP)) or bool(jnp.any(last <= _MIN_GAP)):
+                raise ValueError(f"observer poles {x} are closer than the tuner's minimum spacing "
+                                 f"({_MIN_GAP:g} of the interval [{lo}, {hi}]) or outside it")
+            gaps = (gaps - _MIN_GAP) / (1.0 - n_gaps * _MIN_GAP)
+            last = (last - _MIN_GAP) / (1.0 - n_gaps * _MIN_GAP)
+            # softmax logits relative to the fixed last logit 0: log(gap_i / gap_last)
+            theta[name] = jnp.log(gaps) - jnp.log(last)
+    return theta
