@@ -10,11 +10,9 @@ import time
 
 def force_host_devices(n: int | None) -> None:
     """Ask XLA for ``n`` host devices (default: one per core). Must run before JAX is imported."""
-    if n is None:
-        n = os.cpu_count() or 1
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    from ngmpc_jax.hostdevices import use_host_devices
+
+    use_host_devices(n)
 
 
 def median_time(fn, repeats: int) -> tuple[float, list[float]]:

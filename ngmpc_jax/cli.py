@@ -185,21 +185,12 @@ def _cmd_simulate(args, cfg) -> None:
 _COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo}
 
 
-def _use_all_cores() -> None:
-    """On a CPU host, one XLA device per core (set before JAX starts; an explicit XLA_FLAGS wins)."""
-    import os
-
-    if "jax" in sys.modules:
-        return
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    _use_all_cores()
+    from .hostdevices import use_host_devices
+
+    use_host_devices()
     from .config import ConfigError, load_config
 
     try:

@@ -43,8 +43,8 @@ from ._soa import split
 from .controller import controller_init, controller_step
 from .design import Params, Static, make_design
 from .model import Plant, plant_init, plant_output
-from .perturbations import (Perturbation, PerturbationStatic, nominal_perturbation, perturbed_init,
-                            perturbed_measure, perturbed_step)
+from .perturbations import (Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation,
+                            perturbed_init, perturbed_measure, perturbed_step)
 
 __all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched"]
 
@@ -69,24 +69,18 @@ def _cast(tree, dtype):
     return jax.tree.map(lambda x: jnp.asarray(x).astype(dtype), tree)
 
 
-def _plant_dtype(dtype):
-    """The plant is always simulated in float64 (see the module docstring)."""
-    del dtype
-    return jnp.dtype(jnp.float64)
-
-
 def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: Plant, *, static: Static,
             steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic,
             smooth: bool):
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
-    pdt = _plant_dtype(dtype)
+    pdt = jnp.dtype(jnp.float64)  # the plant is always simulated in float64 (module docstring)
     pl = Plant(*(split(x) for x in _cast(plant, pdt)))
     pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(pdt) for f in _FLOAT_FIELDS})
     r = jnp.asarray(r, dtype)
     n = len(pl.Ap)
     ss = _m.ss_window_samples(Ts, steps)
-    inv_q = jnp.where(pert.encoder_mm > 0, 1.0 / jnp.where(pert.encoder_mm > 0, pert.encoder_mm, 1.0), 0.0)
+    inv_q = encoder_inverse(pert.encoder_mm)  # once per scenario, not per sample
 
     def body(carry, k):
         xp, cs, mc = carry
@@ -127,14 +121,14 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     compiled entry point is :data:`rollout_jit`.
     """
     f64 = jnp.float64
-    params = Params(*(jnp.asarray(x, f64) for x in params))
-    plant = Plant(*(jnp.asarray(x, f64) for x in plant))
+    params = _cast(Params(*params), f64)
+    plant = _cast(Plant(*plant), f64)
     if design_plant is None:
         if plant.Ap.ndim == 3:
             raise ValueError("design_plant (the nominal model) is required when plant is batched")
         design_plant = plant
     else:
-        design_plant = Plant(*(jnp.asarray(x, f64) for x in design_plant))
+        design_plant = _cast(Plant(*design_plant), f64)
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     B = distances_mm.shape[0]
     if perturbation is None:

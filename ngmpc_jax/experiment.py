@@ -68,15 +68,9 @@ def robust_stability(cfg: Config, d, knl_max: float, n: int = 1000, seed: int = 
     """Jury test of the linear loop over ``n`` perturbed linear plants (gain, poles, delay of
     ``[perturbations]``), at ``k_nl = 1`` and at ``k_nl(e_max)``; the gain margin is the
     largest uniform extra plant gain (to 0.01) at which every sampled plant stays stable."""
-    from .scenarios import draw_scenarios
+    from .scenarios import draw_scenarios, linear_plants
 
-    scen = draw_scenarios(cfg, n, seed)
-    v = scen.values
-    gain = v["gain"] * np.maximum(v["gain_extend"], v["gain_retract"])
-    Ap = scen.Ap if scen.Ap is not None else np.asarray(cfg.plant.Ap, np.float64)
-    Bp = scen.Bp if scen.Bp is not None else np.reshape(cfg.plant.Bp, (-1, 1))
-    Cp = scen.Cp if scen.Cp is not None else np.reshape(cfg.plant.Cp, (1, -1))
-    delay = v["delay"].astype(int)
+    Ap, Bp, Cp, gain, delay = linear_plants(cfg, draw_scenarios(cfg, n, seed))
     frac = lambda g, scale=1.0: float(np.mean(perturbed_loop_stable(d, Ap, Bp, Cp, gain * scale, delay, g=g)))  # noqa: E731
     lo, hi = 0.0, 1.0
     if frac(1.0, 1.0) == 1.0:

@@ -54,6 +54,7 @@ __all__ = [
     "perturbed_step",
     "displace_poles",
     "gaussian_noise",
+    "encoder_inverse",
     "companion_step",
     "is_companion",
     "FAMILIES",
@@ -121,11 +122,17 @@ def perturbed_measure(pert: Perturbation, ps: PerturbationStatic, y, k, inv_q=No
     if ps.encoder:
         q = pert.encoder_mm
         if inv_q is None:
-            inv_q = jnp.where(q > 0, 1.0 / jnp.where(q > 0, q, 1.0), 0.0)
+            inv_q = encoder_inverse(q)
         y = jnp.where(q > 0, jnp.round(y * inv_q) * q, y)
     if ps.noise:
         y = y + pert.noise_std_mm * gaussian_noise(pert.noise_key, k).astype(y.dtype)
     return y
+
+
+def encoder_inverse(encoder_mm):
+    """``1 / encoder_mm``, or 0 where there is no encoder quantisation (``encoder_mm = 0``)."""
+    on = encoder_mm > 0
+    return jnp.where(on, 1.0 / jnp.where(on, encoder_mm, 1.0), 0.0)
 
 
 def _pcg_hash(x):

@@ -60,7 +60,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._soa import dot
+from ._soa import dot, matvec
 
 __all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve_eta", "row_bounds", "default_iterations", "n_rows"]
 
@@ -278,7 +278,7 @@ def constrained_du(design, static, xs, u_prev):
         du_unc = -dot(design.K_mpc, xs)
         return jnp.clip(du_unc, lo, hi)
     qd = design.qp
-    eta_u = -jnp.stack([dot(design.K_eta[i], xs) for i in range(design.K_eta.shape[0])])
+    eta_u = -jnp.stack(matvec(design.K_eta, xs))
     l, h = row_bounds(static, u_prev, eta_u.dtype)
     eta = _eta(qd, eta_u, l, h, default_iterations(static))
     du = design.L0 @ eta

@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import PERTURBATION_FAMILIES, Config, Distribution
 
-__all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "draw"]
+__all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "perturbation_arrays", "linear_plants", "draw"]
 
 
 @dataclasses.dataclass
@@ -125,3 +125,20 @@ def perturbation_arrays(scen: ScenarioSet, offset: int):
     return Perturbation(f("gain"), f("gain_extend"), f("gain_retract"), f("deadzone_extend"),
                         f("deadzone_retract"), jnp.asarray(v["delay"], jnp.int32), f("stiction"),
                         f("coulomb"), f("encoder_mm"), f("noise_std_mm"), jnp.asarray(keys, jnp.uint32))
+
+
+def linear_plants(cfg: Config, scen: ScenarioSet):
+    """The linear part of each scenario, for the Jury test: ``(Ap, Bp, Cp, gain, delay)``.
+
+    The plant matrices are the scenario's (displaced poles) or the nominal ones; ``gain``
+    is ``gain * max(gain_extend, gain_retract)`` (the larger of the two directions), and
+    ``delay`` is in whole samples. Dead-zone, friction and quantisation are nonlinear and
+    left to simulation.
+    """
+    v = scen.values
+    gain = v["gain"] * np.maximum(v["gain_extend"], v["gain_retract"])
+    Ap = scen.Ap if scen.Ap is not None else np.asarray(cfg.plant.Ap, np.float64)
+    Bp = scen.Bp if scen.Bp is not None else np.reshape(np.asarray(cfg.plant.Bp, np.float64), (-1, 1))
+    Cp = scen.Cp if scen.Cp is not None else np.reshape(np.asarray(cfg.plant.Cp, np.float64), (1, -1))
+    return Ap, Bp, Cp, gain, v["delay"].astype(int)
+

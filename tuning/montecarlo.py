@@ -28,7 +28,8 @@ from ngmpc_jax.metrics import METRIC_NAMES
 from ngmpc_jax.model import Plant, plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
-from ngmpc_jax.scenarios import ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static
+from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
+                                 perturbation_static)
 
 __all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS"]
 
@@ -83,12 +84,7 @@ def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: 
             bar.update(stop - start)
 
     design = make_design(plant_from_config(cfg.plant), params, static_from_config(cfg))
-    v = scen.values
-    gain_lin = v["gain"] * np.maximum(v["gain_extend"], v["gain_retract"])
-    Ap = scen.Ap if scen.Ap is not None else np.asarray(cfg.plant.Ap)
-    Bp = scen.Bp if scen.Bp is not None else np.reshape(cfg.plant.Bp, (-1, 1))
-    Cp = scen.Cp if scen.Cp is not None else np.reshape(cfg.plant.Cp, (1, -1))
-    stable = perturbed_loop_stable(design, Ap, Bp, Cp, gain_lin, v["delay"].astype(int))
+    stable = perturbed_loop_stable(design, *linear_plants(cfg, scen))
     finite = np.all([np.isfinite(metrics[m]) for m in ("overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm")],
                     axis=0).all(axis=1)
     reasons = {
