@@ -59,7 +59,63 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host runs; see the README)")
     p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("tune", help="gradient-tune k, e_max, R, alpha and the observer poles ([tuning])")
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", required=True,
+                   help="write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("grid", help="grid or random search of the tuned parameters ([tuning.grid]), Pareto front")
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", required=True, help="write grid.csv, pareto.csv and pareto.png")
+    p.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _cmd_tune(args, cfg) -> None:
+    from tuning.report import history_csv, losses_matrix, report_md, summary_line, tuned_toml
+    from tuning.tune import tune
+
+    from . import __version__
+    from .io import atomic_dir, write_json
+    from .plotting import plot_before_after, plot_loss
+
+    out = tune(cfg, progress=not args.no_progress)
+    name = Path(cfg.source).name
+    with atomic_dir(args.out) as tmp:
+        (tmp / "tuned.toml").write_text(tuned_toml(out, cfg.source, __version__))
+        (tmp / "history.csv").write_text(history_csv(out))
+        (tmp / "report.md").write_text(report_md(out, cfg.source))
+        write_json(tmp / "summary.json", _tune_summary(out))
+        plot_loss(tmp / "loss.png", losses_matrix(out), out.result.restart, f"tuning objective ({name})")
+        plot_before_after(tmp / "step_responses.png", cfg.plant.Ts, out.before["nominal"], out.after["nominal"],
+                          out.before["envelope"], out.after["envelope"],
+                          f"NG-CMPC before (dashed) and after (solid) tuning ({name})")
+    print(summary_line(out, args.out))
+
+
+def _tune_summary(out) -> dict:
+    f = lambda p: {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in p._asdict().items()}  # noqa: E731
+    return {"start": f(out.start), "tuned": f(out.tuned), "objective_start": out.objective_start,
+            "objective_tuned": out.objective_tuned, "certification_start": out.certification_start,
+            "certification": out.certification, "timing": out.timing, "fell_back": out.fell_back,
+            "holdout": {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}}
+
+
+def _cmd_grid(args, cfg) -> None:
+    from tuning.grid import grid_csv, grid_search, pareto_csv, summary_line
+
+    from .io import atomic_dir
+    from .plotting import plot_pareto
+
+    res = grid_search(cfg, progress=not args.no_progress)
+    with atomic_dir(args.out) as tmp:
+        (tmp / "grid.csv").write_text(grid_csv(res))
+        (tmp / "pareto.csv").write_text(pareto_csv(res))
+        plot_pareto(tmp / "pareto.png", res.columns, res.front, res.criteria,
+                    f"{res.n_points} points x {res.n_scenarios} scenarios ({Path(cfg.source).name})")
+    print(summary_line(res, args.out))
 
 
 def _cmd_montecarlo(args, cfg) -> None:
@@ -182,7 +238,8 @@ def _cmd_simulate(args, cfg) -> None:
         print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
 
 
-_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo}
+_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
+             "tune": _cmd_tune, "grid": _cmd_grid}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,9 @@ A config file has the sections of the paper's Table 1
                        (a number, or {dist = "fixed" | "uniform" | "normal" | "lognormal" | "choice", ...}),
                        pwm_quantise, end_stops
     [montecarlo]       optional: overshoot_limit_pct, chunk_size, envelope_scenarios, dtype
+    [tuning]           optional: what ``ngmpc tune`` and ``ngmpc grid`` tune, within which bounds,
+                       with which optimiser, objective and margins; sub-tables
+                       [tuning.weights] and [tuning.grid] (see :class:`TuningConfig`)
 
 Units everywhere: position y in mm, valve command u in 8-bit PWM counts
 (+255 extends through valve 1, -255 retracts through valve 2), time in s.
@@ -38,6 +41,11 @@ __all__ = [
     "Distribution",
     "PerturbationsConfig",
     "MonteCarloConfig",
+    "TuningConfig",
+    "TuningWeights",
+    "GridConfig",
+    "GridAxis",
+    "TUNABLE",
     "PERTURBATION_FAMILIES",
     "PlantConfig",
     "MPCConfig",
@@ -179,6 +187,94 @@ class MonteCarloConfig:
     dtype: str = "float32"
 
 
+TUNABLE = ("k", "e_max", "R", "alpha", "poles")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningWeights:
+    """Weights of the tuning objective's terms (see :mod:`tuning.objective`)."""
+
+    itae: float = 1.0
+    overshoot: float = 0.1
+    settling: float = 1.0
+    effort: float = 0.0
+    chatter: float = 0.01
+    noise: float = 0.1
+    stability: float = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GridAxis:
+    """One grid axis: ``n`` points from ``low`` to ``high`` (``scale`` linear or log), or ``values``.
+
+    For ``poles`` the value is the first (slowest-listed) observer pole; the others keep
+    their spacing from ``observer.poles``.
+    """
+
+    name: str
+    low: float | None = None
+    high: float | None = None
+    n: int | None = None
+    scale: str = "linear"
+    values: tuple[float, ...] | None = None
+
+    def points(self) -> np.ndarray:
+        if self.values is not None:
+            return np.asarray(self.values, np.float64)
+        if self.scale == "log":
+            return np.geomspace(self.low, self.high, self.n)
+        return np.linspace(self.low, self.high, self.n)
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig:
+    """``ngmpc grid``: a Cartesian product of the axes (``mode = "grid"``) or ``samples``
+    uniform (log-uniform for ``scale = "log"``) draws inside their ranges (``mode = "random"``)."""
+
+    mode: str = "grid"
+    samples: int = 256
+    seed: int = 0
+    chunk_size: int = 64
+    axes: tuple[GridAxis, ...] = (
+        GridAxis("k", 2.0, 40.0, 13, "log"),
+        GridAxis("e_max", 0.01, 1.0, 13, "log"),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """``ngmpc tune``: parameters, bounds, optimiser, objective, margins, scenario batch."""
+
+    tuned: tuple[str, ...] = TUNABLE
+    k: tuple[float, float] = (0.5, 40.0)
+    e_max: tuple[float, float] = (0.01, 5.0)
+    R: tuple[float, float] = (1e-3, 10.0)
+    alpha: tuple[float, float] = (0.0, 0.9)
+    poles: tuple[float, float] = (0.0, 0.95)
+    optimizer: str = "adam"
+    learning_rate: float = 0.05
+    schedule: str = "cosine"
+    steps: int = 150
+    clip_norm: float = 1.0
+    restarts: int = 4
+    restart_spread: float = 1.0
+    patience: int = 25
+    rel_tol: float = 1e-4
+    gradient: str = "auto"
+    n_plants: int = 32
+    seed: int = 1
+    holdout_seed: int = 1000
+    holdout_n: int = 1000
+    dtype: str = "float64"
+    aggregation: str = "cvar"
+    cvar_beta: float = 0.8
+    smooth_max_tau: float = 0.1
+    spectral_radius_margin: float = 0.02
+    knl_margin: float = 0.2
+    weights: TuningWeights = TuningWeights()
+    grid: GridConfig = GridConfig()
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     plant: PlantConfig
@@ -188,6 +284,7 @@ class Config:
     experiment: ExperimentConfig
     perturbations: PerturbationsConfig = PerturbationsConfig()
     montecarlo: MonteCarloConfig = MonteCarloConfig()
+    tuning: TuningConfig = TuningConfig()
     source: str = "<dict>"
 
     @property
@@ -204,6 +301,7 @@ _SECTIONS: dict[str, type] = {
     "experiment": ExperimentConfig,
     "perturbations": PerturbationsConfig,
     "montecarlo": MonteCarloConfig,
+    "tuning": TuningConfig,
 }
 # Sections later issues add; accepted and kept verbatim so a config written for a
 # newer feature still loads for the commands that do not use it.
@@ -499,6 +597,140 @@ def _parse_montecarlo(raw: dict) -> MonteCarloConfig:
     return MonteCarloConfig(overshoot_limit_pct=lim, chunk_size=chunk, envelope_scenarios=env, dtype=dtype)
 
 
+def _bounds(field: str, v: Any) -> tuple[float, float]:
+    b = _vector(field, v)
+    if len(b) != 2:
+        raise ConfigError(f"{field} must be [low, high], got {_fmt(list(v)) if isinstance(v, list) else _fmt(v)}")
+    _check(b[0] < b[1], field, "[low, high] with low < high", list(b))
+    return b
+
+
+def _choice(field: str, v: Any, allowed: tuple[str, ...]) -> str:
+    _check(isinstance(v, str) and v in allowed, field, " or ".join(repr(a) for a in allowed), v)
+    return v
+
+
+def _known(sec: dict, field: str, known: set) -> None:
+    for key in sec:
+        if key not in known:
+            raise ConfigError(f"{field}.{key} is not a known key (known: {', '.join(sorted(known))})")
+
+
+def _parse_grid_axis(field: str, name: str, v: Any) -> GridAxis:
+    if name not in TUNABLE:
+        raise ConfigError(f"{field} is not a tunable parameter (tunable: {', '.join(TUNABLE)})")
+    if isinstance(v, list):
+        vals = _vector(field, v)
+        if not vals:
+            raise ConfigError(f"{field} must not be empty")
+        return GridAxis(name, values=vals)
+    if not isinstance(v, dict):
+        raise ConfigError(f"{field} must be a list of values or {{low, high, n, scale}}, got {_fmt(v)}")
+    _known(v, field, {"low", "high", "n", "scale"})
+    for key in ("low", "high", "n"):
+        if key not in v:
+            raise ConfigError(f"{field}.{key} is missing")
+    low, high = _number(f"{field}.low", v["low"]), _number(f"{field}.high", v["high"])
+    _check(low < high, f"{field}.low", f"< {field}.high ({_fmt(high)})", low)
+    n = _integer(f"{field}.n", v["n"])
+    _check(2 <= n <= 10_000, f"{field}.n", "in [2, 10000]", n)
+    scale = _choice(f"{field}.scale", v.get("scale", "linear"), ("linear", "log"))
+    if scale == "log":
+        _check(low > 0, f"{field}.low", "> 0 for scale = 'log'", low)
+    return GridAxis(name, low, high, n, scale)
+
+
+def _parse_grid(s: dict) -> GridConfig:
+    d = GridConfig()
+    if not isinstance(s, dict):
+        raise ConfigError(f"tuning.grid must be a table [tuning.grid], got {_fmt(s)}")
+    mode = _choice("tuning.grid.mode", s.get("mode", d.mode), ("grid", "random"))
+    samples = _integer("tuning.grid.samples", s.get("samples", d.samples))
+    _check(1 <= samples <= 10_000_000, "tuning.grid.samples", "in [1, 1e7]", samples)
+    seed = _integer("tuning.grid.seed", s.get("seed", d.seed))
+    _check(0 <= seed < 2**32, "tuning.grid.seed", "in [0, 2^32)", seed)
+    chunk = _integer("tuning.grid.chunk_size", s.get("chunk_size", d.chunk_size))
+    _check(chunk >= 1, "tuning.grid.chunk_size", ">= 1", chunk)
+    names = [k for k in s if k not in ("mode", "samples", "seed", "chunk_size")]
+    axes = tuple(_parse_grid_axis(f"tuning.grid.{k}", k, s[k]) for k in names) if names else d.axes
+    if mode == "random":
+        for a in axes:
+            if a.values is not None:
+                raise ConfigError(f"tuning.grid.{a.name} must be {{low, high, n, scale}} in mode = 'random' "
+                                  "(random samples are drawn inside [low, high])")
+    else:
+        size = int(np.prod([a.points().size for a in axes]))
+        _check(size <= 10_000_000, "tuning.grid", "at most 1e7 points in all", size)
+    return GridConfig(mode=mode, samples=samples, seed=seed, chunk_size=chunk, axes=axes)
+
+
+def _parse_tuning(raw: dict) -> TuningConfig:
+    s = _section(raw, "tuning", required=False)
+    d = TuningConfig()
+    kw: dict[str, Any] = {}
+    tuned = s.get("tuned", list(d.tuned))
+    if isinstance(tuned, str):
+        tuned = [tuned]
+    if not isinstance(tuned, list) or not tuned:
+        raise ConfigError(f"tuning.tuned must be a non-empty list of parameter names, got {_fmt(tuned)}")
+    for name in tuned:
+        if name not in TUNABLE:
+            raise ConfigError(f"tuning.tuned: {_fmt(name)} is not tunable (tunable: {', '.join(TUNABLE)})")
+    if len(set(tuned)) != len(tuned):
+        raise ConfigError("tuning.tuned must not repeat a parameter")
+    kw["tuned"] = tuple(n for n in TUNABLE if n in tuned)
+    for name in ("k", "e_max", "R"):
+        b = _bounds(f"tuning.{name}", s.get(name, list(getattr(d, name))))
+        _check(b[0] > 0, f"tuning.{name}", "[low, high] with low > 0 (log-scaled)", list(b))
+        kw[name] = b
+    b = _bounds("tuning.alpha", s.get("alpha", list(d.alpha)))
+    _check(0 <= b[0] and b[1] < 1, "tuning.alpha", "[low, high] inside [0, 1)", list(b))
+    kw["alpha"] = b
+    b = _bounds("tuning.poles", s.get("poles", list(d.poles)))
+    _check(-1 < b[0] and b[1] < 1, "tuning.poles", "[low, high] inside (-1, 1)", list(b))
+    kw["poles"] = b
+    kw["optimizer"] = _choice("tuning.optimizer", s.get("optimizer", d.optimizer), ("adam", "sgd"))
+    kw["schedule"] = _choice("tuning.schedule", s.get("schedule", d.schedule), ("constant", "cosine", "exponential"))
+    kw["gradient"] = _choice("tuning.gradient", s.get("gradient", d.gradient), ("auto", "forward", "reverse"))
+    kw["aggregation"] = _choice("tuning.aggregation", s.get("aggregation", d.aggregation), ("mean", "cvar", "smooth_max"))
+    kw["dtype"] = _choice("tuning.dtype", s.get("dtype", d.dtype), ("float32", "float64"))
+    for name, rule, ok in (
+        ("learning_rate", "> 0", lambda x: x > 0),
+        ("clip_norm", "> 0", lambda x: x > 0),
+        ("restart_spread", ">= 0", lambda x: x >= 0),
+        ("rel_tol", ">= 0", lambda x: x >= 0),
+        ("cvar_beta", "in (0, 1)", lambda x: 0 < x < 1),
+        ("smooth_max_tau", "> 0", lambda x: x > 0),
+        ("spectral_radius_margin", "in (0, 1)", lambda x: 0 < x < 1),
+        ("knl_margin", ">= 0", lambda x: x >= 0),
+    ):
+        x = _number(f"tuning.{name}", s.get(name, getattr(d, name)))
+        _check(ok(x), f"tuning.{name}", rule, x)
+        kw[name] = x
+    for name, lo, hi in (("steps", 1, 100_000), ("restarts", 1, 1024), ("patience", 1, 100_000),
+                         ("n_plants", 0, 1_000_000), ("holdout_n", 1, 10_000_000),
+                         ("seed", 0, 2**32 - 1), ("holdout_seed", 0, 2**32 - 1)):
+        x = _integer(f"tuning.{name}", s.get(name, getattr(d, name)))
+        _check(lo <= x <= hi, f"tuning.{name}", f"in [{lo}, {hi}]", x)
+        kw[name] = x
+    if kw["holdout_seed"] == kw["seed"]:
+        raise ConfigError(f"tuning.holdout_seed must differ from tuning.seed ({kw['seed']}): "
+                          "the held-out Monte Carlo must use draws the tuner never saw")
+    w = s.get("weights", {})
+    if not isinstance(w, dict):
+        raise ConfigError(f"tuning.weights must be a table [tuning.weights], got {_fmt(w)}")
+    wd = TuningWeights()
+    _known(w, "tuning.weights", {f.name for f in dataclasses.fields(TuningWeights)})
+    wkw = {}
+    for f in dataclasses.fields(TuningWeights):
+        x = _number(f"tuning.weights.{f.name}", w.get(f.name, getattr(wd, f.name)))
+        _check(x >= 0, f"tuning.weights.{f.name}", ">= 0", x)
+        wkw[f.name] = x
+    kw["weights"] = TuningWeights(**wkw)
+    kw["grid"] = _parse_grid(s.get("grid", {}))
+    return TuningConfig(**kw)
+
+
 def parse_config(raw: dict, source: str = "<dict>") -> Config:
     """Validate a raw TOML dictionary into a :class:`Config`."""
     if not isinstance(raw, dict):
@@ -515,7 +747,7 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
     exp = _parse_experiment(raw, plant.stroke_mm, plant.Ts)
     cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
                  experiment=exp, perturbations=_parse_perturbations(raw),
-                 montecarlo=_parse_montecarlo(raw), source=source)
+                 montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), source=source)
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg
@@ -595,9 +827,24 @@ def config_to_dict(cfg: Config) -> dict:
                 sec[fam] = _distribution_to_dict(dist)
             out[name] = sec
             continue
+        if name == "tuning":
+            out[name] = _tuning_to_dict(cfg.tuning)
+            continue
         sec = dataclasses.asdict(getattr(cfg, name))
         out[name] = {k: _plain(v) for k, v in sec.items() if v is not None}
     return out
+
+
+def _tuning_to_dict(t: TuningConfig) -> dict:
+    sec = {f.name: _plain(getattr(t, f.name)) for f in dataclasses.fields(t) if f.name not in ("weights", "grid")}
+    sec["weights"] = dataclasses.asdict(t.weights)
+    g = t.grid
+    grid: dict[str, Any] = {"mode": g.mode, "samples": g.samples, "seed": g.seed, "chunk_size": g.chunk_size}
+    for a in g.axes:
+        grid[a.name] = (_plain(a.values) if a.values is not None
+                        else {"low": a.low, "high": a.high, "n": a.n, "scale": a.scale})
+    sec["grid"] = grid
+    return sec
 
 
 def _distribution_to_dict(d: Distribution) -> dict:

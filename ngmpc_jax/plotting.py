@@ -83,3 +83,76 @@ def plot_failures(path, failures: dict, n: int, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_loss(path, losses: np.ndarray, best_restart: int, title: str) -> None:
+    """Objective against step, one line per restart (``losses (steps, restarts)``)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    losses = np.asarray(losses, np.float64)
+    for i in range(losses.shape[1]):
+        ax.plot(np.arange(losses.shape[0]), losses[:, i], lw=2.0 if i == best_restart else 0.9,
+                label=f"restart {i}" + (" (best)" if i == best_restart else ""))
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective")
+    finite = losses[np.isfinite(losses)]
+    if finite.size and finite.min() > 0 and finite.max() / finite.min() > 20:
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], env_before: dict, env_after: dict,
+                      title: str) -> None:
+    """Nominal step responses before (dashed) and after (solid) tuning, and the p5-p95 envelopes
+    of the held-out perturbed plants before and after, at every distance."""
+    fig, (ax_n, ax_e) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    t_end = 0.5
+    for rb, ra in zip(before, after):
+        yb, ya = np.asarray(rb["y_mm"]), np.asarray(ra["y_mm"])
+        t = np.arange(ya.size) * Ts
+        line, = ax_n.plot(t, ya, label=f"{ra['distance_mm']:g} mm tuned")
+        ax_n.plot(t, yb, color=line.get_color(), ls="--", lw=0.9, label=f"{rb['distance_mm']:g} mm start")
+        ax_n.axhline(ra["distance_mm"], color=line.get_color(), lw=0.5, ls=":")
+        for r in (rb, ra):
+            if r["settling_time_s"] is not None:
+                t_end = max(t_end, r["settling_time_s"])
+    for env, ls, alpha, tag in ((env_before, "--", 0.15, "start"), (env_after, "-", 0.3, "tuned")):
+        for i, (r, (t, p5, p50, p95)) in enumerate(sorted(env.items())):
+            color = f"C{i}"
+            ax_e.plot(t, p50, color=color, ls=ls, lw=1.0, label=f"{r:g} mm {tag} (median)")
+            ax_e.fill_between(t, p5, p95, color=color, alpha=alpha, lw=0)
+    for ax in (ax_n, ax_e):
+        ax.set_xlim(0, 2.0 * t_end + 0.3)
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    ax_n.set_ylabel("position y [mm]")
+    ax_n.set_title("nominal plant")
+    ax_e.set_title("held-out perturbed plants: median and p5-p95")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str) -> None:
+    """Grid points in the plane of the first two criteria, coloured by the third; the front ringed."""
+    x, y, c = (np.asarray(points[k], np.float64) for k in labels)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ok = np.isfinite(x) & np.isfinite(y)
+    sc = ax.scatter(x[ok], y[ok], c=c[ok], s=14, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label=labels[2])
+    f = front & ok
+    ax.scatter(x[f], y[f], s=60, facecolors="none", edgecolors="tab:red", label="Pareto front")
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

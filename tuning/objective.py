@@ -1,10 +1,10 @@
-"""Objective pieces over a scenario batch: per-scenario losses and their aggregation.
+"""The tuning objective over a scenario batch: per-scenario losses, aggregation, penalties.
 
-Per scenario (all from :class:`ngmpc_jax.SmoothMetrics`, differentiable):
+Per scenario (from :class:`ngmpc_jax.SmoothMetrics`, differentiable):
 ``w_itae itae + w_overshoot soft_overshoot_pct + w_settling soft_settling_s
 + w_effort effort + w_chatter chatter``.
 
-Across scenarios:
+Across scenarios (:func:`aggregate`):
 
 * ``mean``;
 * ``cvar`` at level ``beta``: the mean of the worst ``(1 - beta)`` fraction, in the
@@ -13,16 +13,40 @@ Across scenarios:
   ``(1 - beta) n`` is a whole number; the tests check it against a sorted mean);
 * ``smooth_max`` at temperature ``tau``: ``tau logsumexp(x / tau)``, which lies in
   ``[max x, max x + tau log n]``.
+
+Terms of the parameters alone (the nominal linear loop, no rollout):
+
+* measurement-noise sensitivity :func:`noise_gain`: the H2 norm from white measurement
+  noise (mm) to the valve command ``u`` (PWM counts) of the nominal linear loop at
+  ``k_nl = 1``. Times the noise standard deviation it is the standard deviation of ``u``
+  the noise causes. Fast observer poles track faster and pass more noise to the valves;
+  the term is ``w_noise 100 sigma H2 / 255``, the
+  noise-driven command standard deviation in % of full scale. (Noisy scenarios in the batch add the
+  same effect through ``chatter``; this term measures it without sampling error.)
+* stability :func:`stability_radii`: the spectral radius of the nominal loop at
+  ``k_nl = 1`` and at ``k_nl = (1 + knl_margin) k_nl(e_max)``. By the separation
+  principle (:mod:`ngmpc_jax.stability`) it is ``max(rho(A - B K_g), max |poles|)``, so
+  only the 4x4 regulator block is decomposed (its eigenvalues are well separated for
+  the designs here, so their derivatives are well conditioned, unlike the clustered
+  observer poles, which enter directly). The penalty is
+  ``w_stability [(rho_1 - (1 - margin))_+^2 + (rho_knl - (1 - margin))_+^2] / margin^2``,
+  zero inside the certified region and quadratic outside it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-__all__ = ["LossWeights", "scenario_loss", "aggregate"]
+from ngmpc_jax.nonlinear_gain import k_nl_max
+
+__all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggregate", "noise_gain",
+           "stability_radii", "stability_penalty", "AGGREGATIONS"]
+
+AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +56,33 @@ class LossWeights:
     settling: float = 1.0
     effort: float = 0.0
     chatter: float = 0.01
+    noise: float = 0.1
+    stability: float = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveSettings:
+    """How per-scenario losses become one number, and the certification margins."""
+
+    weights: LossWeights = LossWeights()
+    aggregation: str = "cvar"
+    cvar_beta: float = 0.8
+    smooth_max_tau: float = 0.1
+    spectral_radius_margin: float = 0.02   # certified: rho(k_nl = 1) <= 1 - margin
+    knl_margin: float = 0.2                # certified: (1 + knl_margin) k_nl(e_max) below the bound
+    noise_std_mm: float = 0.0              # measurement noise for the noise term (encoder included)
+
+
+class Terms(NamedTuple):
+    """The objective's parts (scalars), for histories and reports."""
+
+    loss: object
+    performance: object      # aggregated scenario losses
+    noise: object            # w_noise 100 sigma H2 / 255
+    penalty: object          # w_stability * stability penalty
+    rho: object              # nominal spectral radius at k_nl = 1
+    rho_knl: object          # at (1 + knl_margin) k_nl(e_max)
+    noise_u_std_pwm: object  # sigma H2
 
 
 def scenario_loss(smooth, w: LossWeights):
@@ -50,3 +101,46 @@ def aggregate(x, how: str = "mean", *, beta: float = 0.9, tau: float = 0.1):
     if how == "smooth_max":
         return tau * jax.nn.logsumexp(x / tau)
     raise ValueError(f"aggregation must be mean, cvar or smooth_max, got {how!r}")
+
+
+def _regulator(design, g):
+    K = design.K_mpc * jnp.concatenate([jnp.ones_like(design.K_mpc[:-1]), jnp.reshape(g, (1,))])
+    return design.A - design.B @ K[None, :]
+
+
+def stability_radii(design, params, knl_margin: float):
+    """``(rho at k_nl = 1, rho at k_nl = (1 + knl_margin) k_nl(e_max))`` of the nominal loop."""
+    obs = jnp.max(jnp.abs(params.poles))
+
+    def rho(g):
+        return jnp.maximum(jnp.max(jnp.abs(jnp.linalg.eigvals(_regulator(design, g)))), obs)
+
+    return rho(jnp.asarray(1.0, design.A.dtype)), rho((1.0 + knl_margin) * k_nl_max(params.k, params.e_max))
+
+
+def stability_penalty(rho, rho_knl, margin: float):
+    lim = 1.0 - margin
+    return (jnp.maximum(rho - lim, 0.0) ** 2 + jnp.maximum(rho_knl - lim, 0.0) ** 2) / margin**2
+
+
+def noise_gain(plant, design, *, doublings: int = 12):
+    """H2 norm from measurement noise (mm) to ``u`` (PWM counts) of the nominal loop at ``k_nl = 1``.
+
+    In the coordinates of :func:`ngmpc_jax.stability.closed_loop_matrix`,
+    ``z(k+1) = Acl z(k) + E v(k)`` with ``E = [0; K_obs; 0]`` (the noise enters through the
+    observer's innovation) and ``u(k) = c z(k)`` with ``c = Acl[-1]``, so
+    ``H2^2 = sum_i (c Acl^i E)^2 = c X c^T`` with the Gramian ``X = sum_i Acl^i E E^T Acl^iT``,
+    summed by doubling (``X <- X + A X A^T``, ``A <- A^2``): ``2^doublings`` terms.
+    """
+    from ngmpc_jax.stability import closed_loop_matrix
+
+    Acl = closed_loop_matrix(plant, design, 1.0)
+    n = plant.Ap.shape[0]
+    E = jnp.concatenate([jnp.zeros((n,), Acl.dtype), design.K_obs, jnp.zeros((1,), Acl.dtype)])
+    X = jnp.outer(E, E)
+    A = Acl
+    for _ in range(doublings):
+        X = X + A @ X @ A.T
+        A = A @ A
+    c = Acl[-1]
+    return jnp.sqrt(c @ X @ c)

@@ -24,11 +24,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from ngmpc_jax.config import TUNABLE
 from ngmpc_jax.design import Params
 
 __all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE"]
 
-TUNABLE = ("k", "e_max", "R", "alpha", "poles")
 _LOG = ("k", "e_max", "R")
 _MIN_GAP = 1e-4  # smallest pole spacing, as a fraction of the poles' interval
 
@@ -43,6 +43,12 @@ class TuningSpace:
     R: tuple[float, float] = (1e-3, 10.0)
     alpha: tuple[float, float] = (0.0, 0.9)
     poles: tuple[float, float] = (0.0, 0.95)
+
+    @classmethod
+    def from_config(cls, tuning) -> "TuningSpace":
+        """From a validated :class:`ngmpc_jax.config.TuningConfig`."""
+        return cls(tuned=tuning.tuned, k=tuning.k, e_max=tuning.e_max, R=tuning.R, alpha=tuning.alpha,
+                   poles=tuning.poles)
 
     def __post_init__(self):
         for name in self.tuned:

@@ -1,0 +1,97 @@
+"""The tuner's scenario batch: distances x (nominal plant + perturbed plants), fixed once.
+
+The objective is a sample average over a fixed batch (a sample-average
+approximation): the batch is drawn once from ``tuning.seed`` and every step of the
+tuner sees the same scenarios, so the objective is a deterministic function of the
+parameters and the same seed gives the same tuned gains.
+
+Scenario ``0`` is the nominal plant; scenarios ``1 .. n_plants`` are draws of
+``[perturbations]`` (see :mod:`ngmpc_jax.scenarios`). Each runs at every distance of
+``experiment.distances_mm``, so the batch has ``(n_plants + 1) * n_distances`` rows,
+scenario-major.
+
+Differentiable stand-ins for the quantisers. Rounding has zero derivative almost
+everywhere, so a loss through ``round(y / q) q`` or ``round(u)`` gives the tuner no
+signal about what happens between quantisation steps. In the tuning batch (only) the
+encoder quantiser is replaced by its additive-noise model: uniform rounding error of
+variance ``q^2 / 12``, merged into the Gaussian measurement noise as
+``noise_std = sqrt(noise_std^2 + q^2 / 12)``; PWM rounding is switched off. The
+held-out Monte Carlo of the report runs the real quantisers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ngmpc_jax.config import Config
+from ngmpc_jax.model import Plant, plant_from_config
+from ngmpc_jax.perturbations import Perturbation, PerturbationStatic
+from ngmpc_jax.scenarios import ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static
+
+__all__ = ["TuningBatch", "make_batch", "differentiable_scenarios"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningBatch:
+    """Arrays of one batch (leading axis ``B``) and the static switches that go with them."""
+
+    distances_mm: jax.Array          # (B,)
+    plant: Plant                     # batched (B, n, n) ... or the nominal plant
+    design_plant: Plant              # the nominal model the controller is designed on
+    perturbation: Perturbation       # each leaf (B,)
+    pstatic: PerturbationStatic
+    n_plants: int                    # perturbed plants (the nominal one not counted)
+    n_distances: int
+
+    @property
+    def size(self) -> int:
+        return int(self.distances_mm.shape[0])
+
+
+def differentiable_scenarios(scen: ScenarioSet) -> ScenarioSet:
+    """The encoder quantiser as additive noise (module docstring); other values unchanged."""
+    v = dict(scen.values)
+    q = v["encoder_mm"]
+    v["noise_std_mm"] = np.sqrt(v["noise_std_mm"] ** 2 + q**2 / 12.0)
+    v["encoder_mm"] = np.zeros_like(q)
+    return dataclasses.replace(scen, values=v)
+
+
+def _with_nominal(cfg: Config, scen: ScenarioSet) -> ScenarioSet:
+    """Prepend the nominal plant (no perturbation, no noise) as scenario 0."""
+    nominal = {"gain": 1.0, "gain_extend": 1.0, "gain_retract": 1.0, "pole_shift": 0.0}
+    v = {k: np.concatenate([[nominal.get(k, 0.0)], x]) for k, x in scen.values.items()}
+    max_pole = float(np.max(np.abs(np.linalg.eigvals(np.asarray(cfg.plant.Ap)))))
+    out = ScenarioSet(scen.seed, scen.n + 1, v, np.concatenate([[max_pole], scen.plant_max_pole]))
+    if scen.Ap is not None:
+        Ap0 = np.asarray(cfg.plant.Ap, np.float64)[None]
+        Bp0 = np.reshape(np.asarray(cfg.plant.Bp, np.float64), (1, -1, 1))
+        Cp0 = np.reshape(np.asarray(cfg.plant.Cp, np.float64), (1, 1, -1))
+        out = dataclasses.replace(out, Ap=np.concatenate([Ap0, scen.Ap]), Bp=np.concatenate([Bp0, scen.Bp]),
+                                  Cp=np.concatenate([Cp0, scen.Cp]))
+    return out
+
+
+def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = True) -> TuningBatch:
+    """The nominal plant and ``n_plants`` perturbed ones from ``seed``, at every configured distance."""
+    scen = draw_scenarios(cfg, n_plants, seed)
+    if differentiable:
+        scen = differentiable_scenarios(scen)
+    scen = _with_nominal(cfg, scen)
+    pstatic = perturbation_static(cfg, scen)
+    if differentiable:
+        pstatic = dataclasses.replace(pstatic, pwm_quantise=False, encoder=False)
+    dist = np.asarray(cfg.experiment.distances_mm, np.float64)
+    nd = dist.size
+    pert = jax.tree.map(lambda x: jnp.repeat(x, nd, axis=0), perturbation_arrays(scen, 0))
+    nominal = plant_from_config(cfg.plant)
+    if scen.Ap is None:
+        plant = nominal
+    else:
+        rep = lambda x: jnp.asarray(np.repeat(x, nd, axis=0))  # noqa: E731
+        plant = Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))
+    return TuningBatch(jnp.asarray(np.tile(dist, scen.n)), plant, nominal, pert, pstatic, n_plants, nd)

@@ -1,0 +1,136 @@
+"""A tuning problem from a config: scenario batch, parameter map, objective, certification.
+
+:func:`make_problem` turns a validated config into everything the tuners need;
+:meth:`TuningProblem.loss` is the objective of one (unconstrained) ``theta``,
+differentiable end to end (parameter map -> design -> closed loop -> smooth metrics
+-> aggregation, plus the noise and stability terms of :mod:`tuning.objective`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ngmpc_jax.closed_loop import rollout
+from ngmpc_jax.config import Config, ConfigError
+from ngmpc_jax.design import Params, Static, make_design, params_from_config, static_from_config
+
+from .batch import TuningBatch, make_batch
+from .objective import (LossWeights, ObjectiveSettings, Terms, aggregate, noise_gain, scenario_loss,
+                        stability_penalty, stability_radii)
+from .params import TuningSpace, to_params, to_theta
+
+__all__ = ["TuningProblem", "make_problem", "objective_settings"]
+
+
+def objective_settings(cfg: Config) -> ObjectiveSettings:
+    t = cfg.tuning
+    pc = cfg.perturbations
+    noise = pc.get("noise_std_mm")
+    enc = pc.get("encoder_mm")
+    sigma = math.hypot(noise.support_max() if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
+    w = LossWeights(**dataclasses.asdict(t.weights))
+    return ObjectiveSettings(weights=w, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
+                             smooth_max_tau=t.smooth_max_tau, spectral_radius_margin=t.spectral_radius_margin,
+                             knl_margin=t.knl_margin, noise_std_mm=sigma)
+
+
+def _mean(d) -> float:
+    return {"uniform": lambda: 0.5 * (d.low + d.high), "normal": lambda: d.mean,
+            "lognormal": lambda: math.exp(d.mean + 0.5 * d.sigma**2),
+            "choice": lambda: float(np.dot(d.values, d.p))}[d.dist]()
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningProblem:
+    cfg: Config
+    space: TuningSpace
+    settings: ObjectiveSettings
+    batch: TuningBatch
+    base: Params
+    static: Static
+    steps: int
+    dtype: str
+
+    def params(self, theta) -> Params:
+        return to_params(theta, self.base, self.space)
+
+    def theta0(self) -> dict:
+        return to_theta(self.base, self.space)
+
+    def data(self) -> dict:
+        """The batch's arrays, passed to :meth:`loss` as an argument (not captured as constants).
+
+        They stay on the default device: sharding this small batch (a few hundred
+        scenarios) over host devices made a tuner step 7x slower here (the partitioned
+        backward scan communicates every sample), while placing restarts on separate
+        devices gained only 10 %. Large studies scale through the Monte Carlo instead.
+        """
+        b = self.batch
+        return {"distances_mm": b.distances_mm, "perturbation": b.perturbation, "plant": b.plant,
+                "design_plant": b.design_plant}
+
+    def loss(self, theta, data: dict) -> tuple:
+        """``(objective, Terms)`` of one ``theta`` (traceable; no leading restart axis)."""
+        return self.loss_of_params(self.params(theta), data)
+
+    def rollout(self, p: Params, data: dict, **kw):
+        return rollout(p, data["distances_mm"], data["plant"], data["design_plant"], static=self.static,
+                       steps=self.steps, Ts=self.cfg.plant.Ts, band=self.cfg.experiment.settling_band,
+                       dtype=self.dtype, perturbation=data["perturbation"], perturbation_static=self.batch.pstatic,
+                       **kw)
+
+    def loss_of_params(self, p: Params, data: dict) -> tuple:
+        s = self.settings
+        b = self.batch
+        res = self.rollout(p, data)
+        per = scenario_loss(res.smooth, s.weights).astype(jnp.float64)
+        perf = aggregate(per, s.aggregation, beta=s.cvar_beta, tau=s.smooth_max_tau)
+        design = make_design(b.design_plant, p, self.static)
+        rho, rho_knl = stability_radii(design, p, s.knl_margin)
+        pen = s.weights.stability * stability_penalty(rho, rho_knl, s.spectral_radius_margin)
+        u_std = s.noise_std_mm * noise_gain(b.design_plant, design)
+        noise = s.weights.noise * 100.0 * u_std / 255.0
+        loss = perf + noise + pen
+        return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std)
+
+    def certified(self, terms: Terms):
+        """Traceable: nominal radius and k_nl margin both met (see :mod:`tuning.objective`)."""
+        lim = 1.0 - self.settings.spectral_radius_margin
+        return (terms.rho <= lim) & (terms.rho_knl <= lim) & jnp.isfinite(terms.loss)
+
+
+def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None = None,
+                 steps: int | None = None) -> TuningProblem:
+    """The problem of ``cfg.tuning`` (``n_plants``, ``seed``, ``steps`` override it, for tests)."""
+    t = cfg.tuning
+    try:
+        space = TuningSpace.from_config(t)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    base = params_from_config(cfg)
+    for name in space.tuned:
+        lo, hi = getattr(space, name)
+        v = np.atleast_1d(np.asarray(getattr(base, name)))
+        src = {"k": "nonlinear_gain.k", "e_max": "nonlinear_gain.e_max", "R": "mpc.R", "alpha": "mpc.alpha",
+               "poles": "observer.poles"}[name]
+        if np.any(v <= lo) or np.any(v >= hi):
+            raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
+                              f"{src} = {_show(v)}")
+    batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
+    prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, static_from_config(cfg),
+                         cfg.steps if steps is None else int(steps), t.dtype)
+    try:
+        prob.theta0()
+    except ValueError as exc:
+        raise ConfigError(f"observer.poles: {exc}") from None
+    return prob
+
+
+def _show(v) -> str:
+    v = np.asarray(v, np.float64)
+    return f"{float(v[0]):g}" if v.size == 1 else "[" + ", ".join(f"{x:g}" for x in v) + "]"

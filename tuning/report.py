@@ -1,0 +1,125 @@
+"""Files of ``ngmpc tune``: tuned.toml, history.csv, report.md, and the stdout summary."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+
+import numpy as np
+import tomli_w
+
+from ngmpc_jax.config import config_to_dict
+from ngmpc_jax.metrics import METRIC_NAMES
+
+from .tune import TuneOutcome
+
+__all__ = ["tuned_toml", "history_csv", "report_md", "summary_line", "losses_matrix"]
+
+
+def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
+    """A complete config (every command accepts it) with the tuned gains, and a provenance header."""
+    c = out.certification
+    head = [
+        f"# Tuned by ngmpc-jax {version} from {source} on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"# Robust objective {out.objective_start['loss']:.6g} (start) -> {out.objective_tuned['loss']:.6g} (tuned);"
+        f" certified: {c['certified']} (spectral radius {c['spectral_radius']:.4f} <= {c['spectral_radius_limit']:.4f},"
+        f" (1 + {c['knl_margin']:g}) k_nl(e_max) = {(1 + c['knl_margin']) * c['k_nl_at_e_max']:.4f}"
+        f" < bound {c['knl_stability_bound']:.4f}).",
+    ]
+    if out.fell_back:
+        head.append("# No certified iterate was found: these are the start gains, unchanged.")
+    return "\n".join(head) + "\n\n" + tomli_w.dumps(config_to_dict(out.tuned_config))
+
+
+def losses_matrix(out: TuneOutcome) -> np.ndarray:
+    return np.stack([h["loss"] for h in out.result.history])
+
+
+def history_csv(out: TuneOutcome) -> str:
+    """``step, loss, <one column per tuned number>`` for the restart that won, then per-restart losses."""
+    res = out.result
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    R = res.best_loss.size
+    w.writerow(["step", "loss", *out.names, "certified", "spectral_radius", *[f"loss_restart_{i}" for i in range(R)]])
+    i = res.restart
+    for h, row in zip(res.history, out.param_history[:, i]):
+        w.writerow([h["step"], repr(float(h["loss"][i])), *[repr(float(x)) for x in row],
+                    int(h["ok"][i]), repr(float(h["aux"].rho[i])), *[repr(float(x)) for x in h["loss"]]])
+    return buf.getvalue()
+
+
+def _fmt(v, spec=".3f"):
+    return "never" if v is None else format(v, spec)
+
+
+def _params_table(out: TuneOutcome) -> list[str]:
+    rows = ["| parameter | start | tuned |", "|---|---|---|"]
+    for name in ("k", "e_max", "R", "alpha", "poles"):
+        a, b = (np.asarray(getattr(p, name), np.float64) for p in (out.start, out.tuned))
+        show = (lambda x: ", ".join(f"{v:.5g}" for v in np.atleast_1d(x)))  # noqa: E731
+        rows.append(f"| {name} | {show(a)} | {show(b)} |")
+    return rows
+
+
+def report_md(out: TuneOutcome, cfg_source: str) -> str:
+    c0, c1 = out.certification_start, out.certification
+    o0, o1 = out.objective_start, out.objective_tuned
+    t = out.timing
+    L = [f"# Tuning report: {cfg_source}", ""]
+    L += [f"Gradient tuner: {t['steps_run']} steps ({'early stop on a plateau' if out.result.stopped_early else 'all steps'}), "
+          f"{out.result.best_loss.size} restarts, {t['gradient_mode']}-mode gradients; the best certified iterate came "
+          f"from restart {out.result.restart} at step {out.result.step}."
+          + (" **No certified iterate was found; the start gains are kept.**" if out.fell_back else ""), ""]
+    L += ["## Parameters", ""] + _params_table(out) + [""]
+    L += ["## Objective on the training batch", "",
+          "| term | start | tuned |", "|---|---|---|"]
+    for k in ("loss", "performance", "noise", "penalty", "rho", "rho_knl", "noise_u_std_pwm"):
+        L.append(f"| {k} | {o0[k]:.6g} | {o1[k]:.6g} |")
+    L += ["", "## Nominal plant: exact metrics", "",
+          "| distance [mm] | | rise [s] | settling [s] | overshoot [%] | e_ss [mm] | max abs u [PWM] |",
+          "|---|---|---|---|---|---|---|"]
+    if out.before is not None:
+        for rb, ra in zip(out.before["nominal"], out.after["nominal"]):
+            for tag, r in (("start", rb), ("tuned", ra)):
+                L.append(f"| {r['distance_mm']:g} | {tag} | {_fmt(r['rise_time_s'])} | {_fmt(r['settling_time_s'])} | "
+                         f"{r['overshoot_pct']:.3f} | {r['steady_state_error_mm']:.2e} | {r['max_abs_u_pwm']:.1f} |")
+        mb, ma = out.before["montecarlo"], out.after["montecarlo"]
+        L += ["", f"## Held-out Monte Carlo: {mb['n_scenarios']} perturbed plants (seed {mb['seed']}, never seen by "
+              "the tuner) x every distance, real quantisers", "",
+              f"Failure rate: start {100 * mb['failure_rate']:.2f} %, tuned {100 * ma['failure_rate']:.2f} % "
+              f"(start {mb['failures']}, tuned {ma['failures']}).", "",
+              "| metric | | p5 | p50 | p95 | max |", "|---|---|---|---|---|---|"]
+        for name in METRIC_NAMES:
+            for tag, m in (("start", mb), ("tuned", ma)):
+                s = m["metrics"][name]
+                L.append(f"| {name} | {tag} | {_fmt(s['p5'], '.4g')} | {_fmt(s['p50'], '.4g')} | "
+                         f"{_fmt(s['p95'], '.4g')} | {_fmt(s['max'], '.4g')} |")
+    L += ["", "## Certification (NumPy float64, nominal model)", "",
+          "| check | start | tuned | limit |", "|---|---|---|---|",
+          f"| spectral radius at k_nl = 1 | {c0['spectral_radius']:.5f} | {c1['spectral_radius']:.5f} | <= {c1['spectral_radius_limit']:.5f} |",
+          f"| k_nl(e_max) | {c0['k_nl_at_e_max']:.4f} | {c1['k_nl_at_e_max']:.4f} | |",
+          f"| k_nl stability bound | {c0['knl_stability_bound']:.4f} | {c1['knl_stability_bound']:.4f} | |",
+          f"| (1 + {c1['knl_margin']:g}) k_nl(e_max) < bound | {c0['k_nl_ok']} | {c1['k_nl_ok']} | |",
+          f"| **certified** | {c0['certified']} | **{c1['certified']}** | |", "",
+          "## Time", "",
+          f"setup {t['setup_s']:.1f} s, compile {t['compile_s']:.1f} s, optimise {t['optimise_s']:.1f} s, "
+          f"certify {t['certify_s']:.1f} s, held-out Monte Carlo {t['holdout_s']:.1f} s; total {t['total_s']:.1f} s "
+          f"on {t['devices']} device(s).", ""]
+    return "\n".join(L)
+
+
+def summary_line(out: TuneOutcome, out_dir: str) -> str:
+    o0, o1 = out.objective_start["loss"], out.objective_tuned["loss"]
+    s = (f"Tuned {', '.join(out.names)} in {out.timing['steps_run']} steps ({out.timing['total_s']:.0f} s): robust "
+         f"objective {o0:.4g} -> {o1:.4g} ({100 * (o1 - o0) / o0:+.1f} %); ")
+    if out.before is not None:
+        mb, ma = out.before["montecarlo"], out.after["montecarlo"]
+        sb, sa = mb["metrics"]["settling_time_s"], ma["metrics"]["settling_time_s"]
+        s += (f"held-out settling p50 {_fmt(sb['p50'])} -> {_fmt(sa['p50'])} s, p95 {_fmt(sb['p95'])} -> "
+              f"{_fmt(sa['p95'])} s, failure rate {100 * mb['failure_rate']:.2f} -> {100 * ma['failure_rate']:.2f} %; ")
+    c = out.certification
+    s += (f"{'certified' if c['certified'] else 'NOT certified'} (spectral radius {c['spectral_radius']:.3f}, "
+          f"k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.2f}). Wrote {out_dir}/")
+    return s

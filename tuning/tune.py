@@ -1,0 +1,158 @@
+"""``ngmpc tune`` as a library call: tune, certify, evaluate on held-out draws.
+
+:func:`tune` runs the gradient tuner of :mod:`tuning.tuner` on the problem of
+:mod:`tuning.problem`, then
+
+* certifies the result independently of the traced objective, in NumPy float64:
+  the spectral radius of the full ``(2n+2)``-state nominal loop at ``k_nl = 1``
+  (:func:`ngmpc_jax.stability.closed_loop_matrix`) must be at most ``1 - margin``,
+  and ``(1 + knl_margin) k_nl(e_max)`` must lie below the ``k_nl`` stability bound
+  found by bisection (:func:`ngmpc_jax.stability.knl_stability_bound`);
+* evaluates the start (the config's gains, Table 1 for ``configs/paper.toml``) and the
+  tuned gains with the exact metrics on the nominal plant at every distance, and by a
+  Monte Carlo of ``tuning.holdout_n`` perturbed plants drawn from ``tuning.holdout_seed``,
+  a seed the tuner never saw, with the real quantisers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import numpy as np
+
+from ngmpc_jax.config import Config, config_to_dict, parse_config
+from ngmpc_jax.design import Params, make_design, params_from_config, static_from_config
+from ngmpc_jax.model import plant_from_config
+from ngmpc_jax.nonlinear_gain import k_nl_max
+from ngmpc_jax.stability import closed_loop_matrix, knl_stability_bound
+
+from .problem import TuningProblem, make_problem
+from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
+
+__all__ = ["TuneOutcome", "tune", "certify", "with_params", "optimiser_settings", "evaluate"]
+
+
+def optimiser_settings(cfg: Config) -> OptimiserSettings:
+    t = cfg.tuning
+    return OptimiserSettings(optimizer=t.optimizer, learning_rate=t.learning_rate, schedule=t.schedule,
+                             steps=t.steps, clip_norm=t.clip_norm, restarts=t.restarts,
+                             restart_spread=t.restart_spread, patience=t.patience, rel_tol=t.rel_tol,
+                             gradient=t.gradient)
+
+
+def with_params(cfg: Config, p: Params) -> Config:
+    """``cfg`` with k, e_max, R, alpha and the observer poles of ``p`` (validated again)."""
+    raw = config_to_dict(cfg)
+    raw["nonlinear_gain"]["k"] = float(p.k)
+    raw["nonlinear_gain"]["e_max"] = float(p.e_max)
+    raw["mpc"]["R"] = float(p.R)
+    raw["mpc"]["alpha"] = float(p.alpha)
+    raw["observer"]["poles"] = [float(x) for x in np.asarray(p.poles)]
+    return parse_config(raw, source=cfg.source)
+
+
+def certify(cfg: Config, p: Params) -> dict:
+    """The certification figures of ``p`` on the nominal model (NumPy float64, see the module docstring)."""
+    plant = plant_from_config(cfg.plant)
+    d = make_design(plant, p, static_from_config(cfg))
+    rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(closed_loop_matrix(plant, d, 1.0), np.float64)))))
+    knl = float(k_nl_max(p.k, p.e_max))
+    bound = float(knl_stability_bound(plant, d, tol=1e-4))
+    t = cfg.tuning
+    lim = 1.0 - t.spectral_radius_margin
+    ok_rho = rho <= lim
+    ok_knl = (1.0 + t.knl_margin) * knl < bound
+    return {"spectral_radius": rho, "spectral_radius_limit": lim, "spectral_radius_ok": bool(ok_rho),
+            "k_nl_at_e_max": knl, "knl_stability_bound": bound, "knl_margin": t.knl_margin,
+            "k_nl_ok": bool(ok_knl), "certified": bool(ok_rho and ok_knl)}
+
+
+def evaluate(cfg: Config, p: Params, *, progress: bool = False) -> dict:
+    """Exact metrics on the nominal plant per distance, and the held-out Monte Carlo summary."""
+    from ngmpc_jax.experiment import simulate
+
+    from .montecarlo import run_montecarlo, summarise
+
+    nominal = simulate(cfg, trajectories=True)["results"]
+    mc = run_montecarlo(cfg, p, cfg.tuning.holdout_n, cfg.tuning.holdout_seed, progress=progress)
+    summary = summarise(mc, controller="ng-cmpc", config=cfg.source, package_version="")
+    return {"nominal": nominal, "montecarlo": summary, "envelope": mc.envelope}
+
+
+@dataclasses.dataclass
+class TuneOutcome:
+    start: Params
+    tuned: Params
+    tuned_config: Config
+    result: TuneResult
+    objective_start: dict         # Terms of the start on the training batch
+    objective_tuned: dict
+    certification_start: dict
+    certification: dict
+    before: dict                  # evaluate() of the start
+    after: dict
+    names: list                   # history column names (one per tuned number)
+    timing: dict
+    fell_back: bool               # no certified iterate: the start is returned
+    param_history: np.ndarray     # (steps, restarts, len(names)) physical values per step
+
+
+def _terms(prob: TuningProblem, p: Params) -> dict:
+    loss, terms = jax.jit(prob.loss_of_params)(p, prob.data())
+    return {k: float(v) for k, v in terms._asdict().items()}
+
+
+def param_columns(prob: TuningProblem) -> list[str]:
+    names = []
+    for name in prob.space.tuned:
+        if name == "poles":
+            names += [f"pole_{i}" for i in range(np.size(prob.base.poles))]
+        else:
+            names.append(name)
+    return names
+
+
+def param_row(prob: TuningProblem, p: Params) -> list[float]:
+    row = []
+    for name in prob.space.tuned:
+        row += [float(x) for x in np.atleast_1d(np.asarray(getattr(p, name)))]
+    return row
+
+
+def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=print) -> TuneOutcome:
+    """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes."""
+    t0 = time.perf_counter()
+    prob = make_problem(cfg)
+    s = optimiser_settings(cfg)
+    data = prob.data()
+    theta0 = restart_starts(prob.theta0(), s.restarts, s.restart_spread, cfg.tuning.seed)
+    t_setup = time.perf_counter() - t0
+    res = optimise(prob.loss, theta0, data, s, certified=prob.certified, progress=progress)
+    fell_back = not math.isfinite(res.loss)
+    tuned = prob.base if fell_back else prob.params(res.theta)
+    tuned = Params(*(np.asarray(x, np.float64) for x in tuned))
+    t1 = time.perf_counter()
+    cert0 = certify(cfg, prob.base)
+    cert = certify(cfg, tuned)
+    tuned_cfg = with_params(cfg, tuned)
+    obj0, obj1 = _terms(prob, prob.base), _terms(prob, tuned)
+    t_cert = time.perf_counter() - t1
+    before = after = None
+    t2 = time.perf_counter()
+    if evaluate_holdout:
+        before = evaluate(cfg, prob.base, progress=progress)
+        after = evaluate(tuned_cfg, tuned, progress=progress)
+    t_eval = time.perf_counter() - t2
+    stacked = {k: np.stack([h["theta"][k] for h in res.history]) for k in res.history[0]["theta"]}
+    phys = jax.jit(jax.vmap(jax.vmap(prob.params)))(stacked)
+    cols = [np.asarray(getattr(phys, n), np.float64).reshape(len(res.history), s.restarts, -1)
+            for n in prob.space.tuned]
+    param_history = np.concatenate(cols, axis=-1)
+    timing = {"setup_s": t_setup, "compile_s": res.compile_s, "optimise_s": res.wall_s - res.compile_s,
+              "certify_s": t_cert, "holdout_s": t_eval, "total_s": time.perf_counter() - t0,
+              "steps_run": res.steps_run, "gradient_mode": res.mode, "devices": len(jax.devices())}
+    return TuneOutcome(prob.base, tuned, tuned_cfg, res, obj0, obj1, cert0, cert, before, after,
+                       param_columns(prob), timing, fell_back, param_history)
