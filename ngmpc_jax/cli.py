@@ -74,33 +74,16 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_tune(args, cfg) -> None:
-    from tuning.report import history_csv, losses_matrix, report_md, summary_line, tuned_toml
+    from tuning.report import summary_line, write_tune_outputs
     from tuning.tune import tune
 
     from . import __version__
-    from .io import atomic_dir, write_json
-    from .plotting import plot_before_after, plot_loss
+    from .io import atomic_dir
 
     out = tune(cfg, progress=not args.no_progress)
-    name = Path(cfg.source).name
     with atomic_dir(args.out) as tmp:
-        (tmp / "tuned.toml").write_text(tuned_toml(out, cfg.source, __version__))
-        (tmp / "history.csv").write_text(history_csv(out))
-        (tmp / "report.md").write_text(report_md(out, cfg.source))
-        write_json(tmp / "summary.json", _tune_summary(out))
-        plot_loss(tmp / "loss.png", losses_matrix(out), out.result.restart, f"tuning objective ({name})")
-        plot_before_after(tmp / "step_responses.png", cfg.plant.Ts, out.before["nominal"], out.after["nominal"],
-                          out.before["envelope"], out.after["envelope"],
-                          f"NG-CMPC before (dashed) and after (solid) tuning ({name})")
+        write_tune_outputs(tmp, out, cfg, __version__)
     print(summary_line(out, args.out))
-
-
-def _tune_summary(out) -> dict:
-    f = lambda p: {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in p._asdict().items()}  # noqa: E731
-    return {"start": f(out.start), "tuned": f(out.tuned), "objective_start": out.objective_start,
-            "objective_tuned": out.objective_tuned, "certification_start": out.certification_start,
-            "certification": out.certification, "timing": out.timing, "fell_back": out.fell_back,
-            "holdout": {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}}
 
 
 def _cmd_grid(args, cfg) -> None:

@@ -58,3 +58,27 @@ def test_montecarlo_batch_script(tmp_path):
     rows = (out / "comparison.csv").read_text().splitlines()
     assert rows[0].startswith("config,controller") and len(rows) == 3
     assert (out / "heavy" / "cmpc" / "summary.json").exists()
+
+
+def test_tuning_benchmark_smoke():
+    out = bench("tuning", "--steps", 40, "--repeats", 1, "--restarts", 2)
+    assert out["n_params"] == 8 and out["restarts"] == 2 and out["steps"] == 40
+    assert out["loss_s"] > 0 and out["forward_s"] > 0 and out["reverse_s"] > 0
+
+
+def test_tune_batch_script(tmp_path):
+    cfgs = tmp_path / "cfgs"
+    cfgs.mkdir()
+    text = (ROOT / "configs" / "paper.toml").read_text()
+    (cfgs / "nominal.toml").write_text(text)
+    (cfgs / "broken.toml").write_text(text.replace("R = 0.1 ", "R = -0.1 "))
+    out = tmp_path / "out"
+    sets = ["experiment.duration_s=1.0", "tuning.steps=3", "tuning.n_plants=1", "tuning.holdout_n=4",
+            "tuning.restarts=1", "montecarlo.envelope_scenarios=2"]
+    p = subprocess.run([sys.executable, "scripts/tune_batch.py", str(cfgs), "--out", str(out),
+                        *[a for s in sets for a in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 2 and "broken.toml" in p.stderr and "mpc.R" in p.stderr
+    rows = (out / "comparison.csv").read_text().splitlines()
+    assert rows[0].startswith("config,objective_start,objective_tuned") and len(rows) == 2
+    assert (out / "nominal" / "tuned.toml").exists() and (out / "nominal" / "report.md").exists()

@@ -70,7 +70,7 @@ def grid_points(cfg: Config) -> dict:
 
 
 _RULES = {"k": (lambda x: x >= 0, ">= 0"), "e_max": (lambda x: x > 0, "> 0 mm"), "R": (lambda x: x > 0, "> 0"),
-          "alpha": (lambda x: 0 <= x < 1, "in [0, 1)")}
+          "alpha": (lambda x: (x >= 0) & (x < 1), "in [0, 1)")}
 
 
 def _params(prob: TuningProblem, pts: dict) -> Params:

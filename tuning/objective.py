@@ -7,10 +7,13 @@ Per scenario (from :class:`ngmpc_jax.SmoothMetrics`, differentiable):
 Across scenarios (:func:`aggregate`):
 
 * ``mean``;
-* ``cvar`` at level ``beta``: the mean of the worst ``(1 - beta)`` fraction, in the
-  Rockafellar-Uryasev form ``min_t t + E[(x - t)_+] / (1 - beta)``, evaluated at its
-  minimiser ``t`` = the ``beta``-quantile (exact for the empirical distribution when
-  ``(1 - beta) n`` is a whole number; the tests check it against a sorted mean);
+* ``cvar`` at level ``beta``: the mean of the worst ``(1 - beta)`` fraction of the
+  empirical distribution, ``(sum of the m largest + frac x_(next)) / ((1 - beta) n)`` with
+  ``(1 - beta) n = m + frac``; this is the Rockafellar-Uryasev
+  ``min_t t + E[(x - t)_+] / (1 - beta)`` evaluated exactly, and, being a weighted sum of
+  sorted values, its gradient is exact wherever no two scenario losses tie (a plug-in
+  ``t`` from an interpolated quantile with ``stop_gradient`` is not a minimiser and
+  biases the gradient);
 * ``smooth_max`` at temperature ``tau``: ``tau logsumexp(x / tau)``, which lies in
   ``[max x, max x + tau log n]``.
 
@@ -40,6 +43,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ngmpc_jax.nonlinear_gain import k_nl_max
 
@@ -96,8 +100,16 @@ def aggregate(x, how: str = "mean", *, beta: float = 0.9, tau: float = 0.1):
     if how == "mean":
         return jnp.mean(x)
     if how == "cvar":
-        t = jax.lax.stop_gradient(jnp.quantile(x, beta))
-        return t + jnp.mean(jnp.maximum(x - t, 0.0)) / (1.0 - beta)
+        n = x.shape[0]
+        tail = (1.0 - beta) * n
+        m = int(np.floor(tail + 1e-9))
+        frac = tail - m
+        xs = jnp.sort(x)[::-1]
+        w = np.zeros(n)
+        w[:m] = 1.0
+        if m < n:
+            w[m] = frac
+        return jnp.dot(xs, jnp.asarray(w / tail, x.dtype))
     if how == "smooth_max":
         return tau * jax.nn.logsumexp(x / tau)
     raise ValueError(f"aggregation must be mean, cvar or smooth_max, got {how!r}")

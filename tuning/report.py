@@ -14,7 +14,8 @@ from ngmpc_jax.metrics import METRIC_NAMES
 
 from .tune import TuneOutcome
 
-__all__ = ["tuned_toml", "history_csv", "report_md", "summary_line", "losses_matrix"]
+__all__ = ["tuned_toml", "history_csv", "report_md", "summary_line", "losses_matrix", "write_tune_outputs",
+           "tune_summary"]
 
 
 def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
@@ -123,3 +124,34 @@ def summary_line(out: TuneOutcome, out_dir: str) -> str:
     s += (f"{'certified' if c['certified'] else 'NOT certified'} (spectral radius {c['spectral_radius']:.3f}, "
           f"k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.2f}). Wrote {out_dir}/")
     return s
+
+
+def tune_summary(out: TuneOutcome) -> dict:
+    """JSON-ready: parameters, objective terms, certification, timing and held-out summaries."""
+    f = lambda p: {k: np.asarray(v, np.float64).tolist() for k, v in p._asdict().items()}  # noqa: E731
+    d = {"start": f(out.start), "tuned": f(out.tuned), "objective_start": out.objective_start,
+         "objective_tuned": out.objective_tuned, "certification_start": out.certification_start,
+         "certification": out.certification, "timing": out.timing, "fell_back": out.fell_back}
+    if out.before is not None:
+        d["holdout"] = {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}
+    return d
+
+
+def write_tune_outputs(folder, out: TuneOutcome, cfg, version: str) -> None:
+    """tuned.toml, history.csv, report.md, summary.json, loss.png, step_responses.png into ``folder``."""
+    from pathlib import Path
+
+    from ngmpc_jax.io import write_json
+    from ngmpc_jax.plotting import plot_before_after, plot_loss
+
+    folder = Path(folder)
+    name = Path(cfg.source).name
+    (folder / "tuned.toml").write_text(tuned_toml(out, cfg.source, version))
+    (folder / "history.csv").write_text(history_csv(out))
+    (folder / "report.md").write_text(report_md(out, cfg.source))
+    write_json(folder / "summary.json", tune_summary(out))
+    plot_loss(folder / "loss.png", losses_matrix(out), out.result.restart, f"tuning objective ({name})")
+    if out.before is not None:
+        plot_before_after(folder / "step_responses.png", cfg.plant.Ts, out.before["nominal"], out.after["nominal"],
+                          out.before["envelope"], out.after["envelope"],
+                          f"NG-CMPC before (dashed) and after (solid) tuning ({name})")

@@ -132,6 +132,13 @@ def _take(tree, i):
 def optimise(loss_fn: Callable, theta0: dict, data, s: OptimiserSettings, *, certified: Callable,
              progress: bool = True, on_step: Callable | None = None) -> TuneResult:
     """Run the tuner from ``theta0`` (each leaf with a leading restart axis ``R``) on ``data``."""
+    # optax mixes its int32 step count with Python floats; keep standard promotion for it
+    # even when the caller runs JAX with strict promotion (as the tests do).
+    with jax.numpy_dtype_promotion("standard"):
+        return _optimise(loss_fn, theta0, data, s, certified=certified, progress=progress, on_step=on_step)
+
+
+def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step) -> TuneResult:
     from tqdm.auto import tqdm
 
     n = n_numbers(_take(theta0, 0))
