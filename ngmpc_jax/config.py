@@ -252,7 +252,7 @@ class TuningConfig:
     alpha: tuple[float, float] = (0.0, 0.9)
     poles: tuple[float, float] = (0.0, 0.95)
     optimizer: str = "adam"
-    learning_rate: float = 0.05
+    learning_rate: float = 0.15
     schedule: str = "cosine"
     steps: int = 150
     clip_norm: float = 1.0

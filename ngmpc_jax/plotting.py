@@ -140,19 +140,28 @@ def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], en
 
 
 def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str) -> None:
-    """Grid points in the plane of the first two criteria, coloured by the third; the front ringed."""
+    """Points in the plane of the first two criteria, coloured by the third, the front ringed:
+    all points (left) and a zoom on the front (right)."""
     x, y, c = (np.asarray(points[k], np.float64) for k in labels)
-    fig, ax = plt.subplots(figsize=(7, 5))
     ok = np.isfinite(x) & np.isfinite(y)
-    sc = ax.scatter(x[ok], y[ok], c=c[ok], s=14, cmap="viridis")
-    fig.colorbar(sc, ax=ax, label=labels[2])
     f = front & ok
-    ax.scatter(x[f], y[f], s=60, facecolors="none", edgecolors="tab:red", label="Pareto front")
-    ax.set_xlabel(labels[0])
-    ax.set_ylabel(labels[1])
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for ax, zoom in zip(axes, (False, True)):
+        sc = ax.scatter(x[ok], y[ok], c=c[ok], s=14, cmap="viridis", vmin=0.0, vmax=max(1e-9, float(np.nanmax(c[ok], initial=0.0))))
+        ax.scatter(x[f], y[f], s=60, facecolors="none", edgecolors="tab:red", label="Pareto front")
+        if zoom and f.any():
+            xs, ys = x[f], y[f]
+            dx = max(xs.max() - xs.min(), 0.05 * max(abs(xs.max()), 1e-3))
+            dy = max(ys.max() - ys.min(), 0.05 * max(abs(ys.max()), 1e-3))
+            ax.set_xlim(xs.min() - dx, xs.max() + 2 * dx)
+            ax.set_ylim(ys.min() - dy, ys.max() + 2 * dy)
+            ax.set_title("zoom on the front")
+        else:
+            ax.set_title(title)
+        ax.set_xlabel(labels[0])
+        ax.set_ylabel(labels[1])
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.colorbar(sc, ax=axes, label=labels[2])
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -11,8 +11,9 @@ Gradient mode. The parameter vector is small (``k, e_max, R, alpha`` and 4 poles
 numbers) and the loop long (2000 samples x hundreds of scenarios). Forward mode
 (``jax.jacfwd``: 8 tangents carried through the scan) needs no ``(T, B)`` tape;
 reverse mode (``jax.value_and_grad``) stores the scan's residuals and runs the loop
-backwards once. Measured on the paper's problem (``benchmarks/tuning.py``), reverse mode
-costs about 2x a plain objective evaluation and forward mode with 8 tangents about 3.5x,
+backwards once. Measured on the paper's problem (``benchmarks/tuning.py``: 99 scenarios,
+4 restarts), reverse mode costs 4.3x a plain objective evaluation and forward mode with 8
+tangents 9.0x,
 so ``tuning.gradient = "auto"`` uses reverse mode, and forward mode only for up to
 ``_FORWARD_MAX_PARAMS`` tuned numbers. The tape of 2000 samples x a few hundred
 scenarios is a few hundred MB; no ``jax.checkpoint`` is needed at these sizes.
@@ -38,7 +39,7 @@ _FORWARD_MAX_PARAMS = 2
 @dataclasses.dataclass(frozen=True)
 class OptimiserSettings:
     optimizer: str = "adam"          # adam | sgd
-    learning_rate: float = 0.05
+    learning_rate: float = 0.15
     schedule: str = "cosine"         # constant | cosine | exponential
     steps: int = 150
     clip_norm: float = 1.0
