@@ -70,7 +70,73 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.add_argument("--out", metavar="DIR", required=True, help="write grid.csv, pareto.csv and pareto.png")
     p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", required=True,
+                   help="write gains.json, ngmpc_controller.h/.c and ngmpc_gains.m")
+    p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false")
+    p.add_argument("--montecarlo", type=int, default=0, metavar="N",
+                   help="run N perturbed scenarios first and record the failure rate (default: none)")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo)")
+
+    p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
+    p.add_argument("file", help="gains.json")
     return parser
+
+
+def _cmd_export(args, cfg) -> None:
+    from . import __version__
+    from .codegen import c_header, c_source, matlab_script
+    from .config import ConfigError
+    from .design import params_from_config
+    from .export import gain_document
+    from .gainfile import check_document, dumps
+    from .io import atomic_dir
+
+    if args.montecarlo < 0:
+        raise ConfigError(f"--montecarlo must be >= 0, got {args.montecarlo}")
+    params = params_from_config(cfg)
+    mc = None
+    if args.montecarlo:
+        from tuning.montecarlo import run_montecarlo, summarise
+
+        res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=False)
+        mc = summarise(res, controller="ng-cmpc", config=cfg.source, package_version=__version__)
+    doc = gain_document(cfg, params, force=args.force, montecarlo=mc, version=__version__)
+    text = dumps(doc)
+    doc = json.loads(text)
+    if doc["certification"]["certified"]:
+        check_document(doc, text)  # what verify will check, before anything is written
+    with atomic_dir(args.out) as tmp:
+        (tmp / "gains.json").write_text(text)
+        (tmp / "ngmpc_controller.h").write_text(c_header(doc))
+        (tmp / "ngmpc_controller.c").write_text(c_source(doc))
+        (tmp / "ngmpc_gains.m").write_text(matlab_script(doc))
+    c = doc["certification"]
+    print(f"exported {'certified' if c['certified'] else 'UNCERTIFIED (--force)'} gains (spectral radius "
+          f"{c['spectral_radius']:.4f}, k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.3f}; "
+          f"{len(doc['test_vectors']['u_pwm'])} test samples, {doc['test_vectors']['constrained_samples']} at a limit) "
+          f"to {args.out}/: gains.json (sha256 {doc['sha256'][:12]}...), ngmpc_controller.h, ngmpc_controller.c, "
+          "ngmpc_gains.m")
+
+
+def _verify(path: str) -> int:
+    import time
+
+    from .gainfile import GainFileError, load
+
+    t0 = time.perf_counter()
+    try:
+        doc = load(path)
+    except GainFileError as exc:
+        print(f"ngmpc verify: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    tv = doc["test_vectors"]
+    print(f"{path}: OK ({doc['schema']}, sha256 {doc['sha256'][:12]}..., certified, spectral radius "
+          f"{doc['certification']['spectral_radius']:.4f}; {len(tv['u_pwm'])} test samples replayed by the real-time "
+          f"controller to 1e-9) in {time.perf_counter() - t0:.2f} s")
+    return 0
 
 
 def _cmd_tune(args, cfg) -> None:
@@ -222,12 +288,14 @@ def _cmd_simulate(args, cfg) -> None:
 
 
 _COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
-             "tune": _cmd_tune, "grid": _cmd_grid}
+             "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if args.command == "verify":  # a gain file, not a config; NumPy and piqp only
+        return _verify(args.file)
     from .hostdevices import use_host_devices
 
     use_host_devices()

@@ -132,9 +132,10 @@ class RealtimeController:
         G, h = self._constraints()
         if np.any(G @ eta > h):
             self.qp_solves += 1
-            sol = qpsolvers.solve_qp(self.Omega, self.Psi @ xs, G, h, solver="piqp", **PIQP_SETTINGS)
+            q = self.Psi @ xs
+            sol = qpsolvers.solve_qp(self.Omega, q, G, h, solver="piqp", **PIQP_SETTINGS)
             if sol is not None:
-                eta = sol
+                eta = _polish(self.Omega, q, G, h, sol)
             else:  # never expected (eta = 0 is feasible); fall back to holding u
                 eta = np.zeros_like(eta)
         du = float(self.L0 @ eta)
@@ -146,6 +147,35 @@ class RealtimeController:
         self.xhat = self.A @ xh + self.B * du + self.K_obs * (y_mm - xh[-1])
         self.u_prev = u
         return u
+
+
+def _polish(Omega, q, G, h, eta):
+    """Exact solution on the active set piqp found (solution polishing, as OSQP does).
+
+    The rows within ``1e-7 (1 + |h|)`` of their bound are taken as active and the KKT
+    system ``[Omega G_A^T; G_A 0] [eta; lam] = [-q; h_A]`` is solved directly. The polished
+    point is kept only if it is feasible and its multipliers are non-negative (then it is
+    the exact optimum, to round-off); otherwise piqp's own solution stands. Interior-point
+    solvers stop near the optimum (about 1e-8 in ``u`` here); polishing makes the
+    real-time controller agree with the JAX loop and the generated C to round-off.
+    """
+    act = np.nonzero(G @ eta >= h - 1e-7 * (1.0 + np.abs(h)))[0]
+    if act.size == 0 or act.size > eta.size:
+        return eta
+    Ga = G[act]
+    n = eta.size
+    K = np.zeros((n + act.size, n + act.size))
+    K[:n, :n] = Omega
+    K[:n, n:] = Ga.T
+    K[n:, :n] = Ga
+    try:
+        z = np.linalg.solve(K, np.concatenate([-q, h[act]]))
+    except np.linalg.LinAlgError:
+        return eta
+    cand, lam = z[:n], z[n:]
+    if np.all(lam >= -1e-9 * (1.0 + np.max(np.abs(lam)))) and np.all(G @ cand <= h + 1e-9 * (1.0 + np.abs(h))):
+        return cand
+    return eta
 
 
 def valve_duties(u_pwm: float, u_max: float = 255.0) -> tuple[int, int]:

@@ -3,11 +3,8 @@
 :func:`tune` runs the gradient tuner of :mod:`tuning.tuner` on the problem of
 :mod:`tuning.problem`, then
 
-* certifies the result independently of the traced objective, in NumPy float64:
-  the spectral radius of the full ``(2n+2)``-state nominal loop at ``k_nl = 1``
-  (:func:`ngmpc_jax.stability.closed_loop_matrix`) must be at most ``1 - margin``,
-  and ``(1 + knl_margin) k_nl(e_max)`` must lie below the ``k_nl`` stability bound
-  found by bisection (:func:`ngmpc_jax.stability.knl_stability_bound`);
+* certifies the result independently of the traced objective, in NumPy float64
+  (:func:`ngmpc_jax.certification.certify`);
 * evaluates the start (the config's gains, Table 1 for ``configs/paper.toml``) and the
   tuned gains with the exact metrics on the nominal plant at every distance, and by a
   Monte Carlo of ``tuning.holdout_n`` perturbed plants drawn from ``tuning.holdout_seed``,
@@ -23,11 +20,9 @@ import time
 import jax
 import numpy as np
 
+from ngmpc_jax.certification import certify
 from ngmpc_jax.config import Config, config_to_dict, parse_config
-from ngmpc_jax.design import Params, make_design, params_from_config, static_from_config
-from ngmpc_jax.model import plant_from_config
-from ngmpc_jax.nonlinear_gain import k_nl_max
-from ngmpc_jax.stability import closed_loop_matrix, knl_stability_bound
+from ngmpc_jax.design import Params
 
 from .problem import TuningProblem, make_problem
 from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
@@ -52,22 +47,6 @@ def with_params(cfg: Config, p: Params) -> Config:
     raw["mpc"]["alpha"] = float(p.alpha)
     raw["observer"]["poles"] = [float(x) for x in np.asarray(p.poles)]
     return parse_config(raw, source=cfg.source)
-
-
-def certify(cfg: Config, p: Params) -> dict:
-    """The certification figures of ``p`` on the nominal model (NumPy float64, see the module docstring)."""
-    plant = plant_from_config(cfg.plant)
-    d = make_design(plant, p, static_from_config(cfg))
-    rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(closed_loop_matrix(plant, d, 1.0), np.float64)))))
-    knl = float(k_nl_max(p.k, p.e_max))
-    bound = float(knl_stability_bound(plant, d, tol=1e-4))
-    t = cfg.tuning
-    lim = 1.0 - t.spectral_radius_margin
-    ok_rho = rho <= lim
-    ok_knl = (1.0 + t.knl_margin) * knl < bound
-    return {"spectral_radius": rho, "spectral_radius_limit": lim, "spectral_radius_ok": bool(ok_rho),
-            "k_nl_at_e_max": knl, "knl_stability_bound": bound, "knl_margin": t.knl_margin,
-            "k_nl_ok": bool(ok_knl), "certified": bool(ok_rho and ok_knl)}
 
 
 def evaluate(cfg: Config, p: Params, *, progress: bool = False) -> dict:
