@@ -82,3 +82,9 @@ def test_tune_batch_script(tmp_path):
     rows = (out / "comparison.csv").read_text().splitlines()
     assert rows[0].startswith("config,objective_start,objective_tuned") and len(rows) == 2
     assert (out / "nominal" / "tuned.toml").exists() and (out / "nominal" / "report.md").exists()
+
+
+def test_export_benchmark_smoke():
+    out = bench("export", "--repeats", 2, "--verify-repeats", 1)
+    for case in out["cases"].values():
+        assert case["c_ns_per_step"] > 0 and case["verify_s"] > 0 and case["samples"] >= 1000
