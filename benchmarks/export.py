@@ -7,7 +7,8 @@ exports ``configs/paper.toml`` as is (``n_constrained = 1``: the exact clip) and
 ``gcc -std=c99 -O2`` and times ``ngmpc_step`` over the test vectors, repeated ``--repeats``
 times (``ngmpc_init`` before each pass), with ``clock_gettime``; then times
 :func:`ngmpc_jax.gainfile.load` (everything ``ngmpc verify`` does). Prints one JSON line with
-``c_ns_per_step`` and ``verify_s`` per case.
+``c_ns_per_step`` (mean), ``c_p50_ns`` / ``c_p99_ns`` (per-call latency, clock cost included)
+and ``verify_s`` per case.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ HARNESS = r"""
 #include <stdlib.h>
 #include <time.h>
 #include "ngmpc_controller.h"
+static double lat[200000];
+static int cmp(const void *a, const void *b) { double x = *(const double *)a, y = *(const double *)b; return (x > y) - (x < y); }
 int main(int argc, char **argv) {
     FILE *f;
     int T, reps, i, rep;
@@ -49,7 +52,21 @@ int main(int argc, char **argv) {
     }
     clock_gettime(CLOCK_MONOTONIC, &t1);
     ns = (double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec);
-    printf("%.6f %.17g\n", ns / ((double)T * reps), sink);
+    {   /* per-call latency (includes the clock's own cost, about 20 ns) */
+        int n = 0, passes = 200000 / T;
+        for (rep = 0; rep < passes; ++rep) {
+            ngmpc_init(&s);
+            for (i = 0; i < T; ++i) {
+                struct timespec a, b;
+                clock_gettime(CLOCK_MONOTONIC, &a);
+                sink += ngmpc_step(&s, y[i], r[i]);
+                clock_gettime(CLOCK_MONOTONIC, &b);
+                lat[n++] = (double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec);
+            }
+        }
+        qsort(lat, (size_t)n, sizeof(double), cmp);
+        printf("%.6f %.3f %.3f %.3f %.17g\n", ns / ((double)T * reps), lat[n / 2], lat[(int)(0.99 * n)], lat[n - 1], sink);
+    }
     return 0;
 }
 """
@@ -88,19 +105,26 @@ def main(argv=None) -> int:
             tv = doc["test_vectors"]
             T = len(tv["u_pwm"])
             (d / "vec.bin").write_bytes(np.asarray(tv["y_mm"], np.float64).tobytes() + np.asarray(tv["r_mm"], np.float64).tobytes())
-            runs = []
+            runs, p50, p99, pmax = [], [], [], []
             for _ in range(3):
                 p = subprocess.run([str(d / "bench"), str(d / "vec.bin"), str(T), str(args.repeats)], capture_output=True,
                                    text=True, check=True)
-                runs.append(float(p.stdout.split()[0]))
+                f = p.stdout.split()
+                runs.append(float(f[0]))
+                p50.append(float(f[1]))
+                p99.append(float(f[2]))
+                pmax.append(float(f[3]))
             times = []
             for _ in range(args.verify_repeats):
                 t0 = time.perf_counter()
                 load(d / "gains.json")
                 times.append(time.perf_counter() - t0)
         out["cases"][name] = {"c_ns_per_step": statistics.median(runs), "c_ns_runs": runs,
+                              "c_p50_ns": statistics.median(p50), "c_p99_ns": statistics.median(p99),
+                              "c_max_ns": statistics.median(pmax),
                               "verify_s": statistics.median(times), "verify_times_s": times, "samples": T}
-        lines.append(f"{name}: C step {statistics.median(runs):.0f} ns, verify {statistics.median(times) * 1e3:.0f} ms")
+        lines.append(f"{name}: C step {statistics.median(runs):.0f} ns mean, p50 {statistics.median(p50):.0f} ns, "
+                     f"p99 {statistics.median(p99):.0f} ns; verify {statistics.median(times) * 1e3:.0f} ms")
     return emit(out, args.json, "; ".join(lines))
 
 

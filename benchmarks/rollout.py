@@ -3,7 +3,7 @@
     python -m benchmarks.rollout --batch 16384 --steps 2000 --json
 
 prints one JSON line with ``scenario_steps_per_s``, ``batch``, ``steps``,
-``devices``, ``dtype`` (and ``n_constrained``, ``compile_s``, ``median_s``,
+``devices``, ``dtype`` (and ``n_constrained``, ``smooth``, ``compile_s``, ``median_s``,
 ``times_s``, machine facts). By default the batch is sharded over every
 device; on a CPU that means one forced host device per core.
 """
@@ -26,6 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--devices", type=int, default=None, help="host devices on CPU (default: one per core)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--config", default="configs/paper.toml")
+    ap.add_argument("--smooth", action="store_true",
+                    help="also stream the tuner's smooth surrogates (default: the exact metrics only, as Monte Carlo)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     force_host_devices(args.devices)
@@ -43,7 +45,7 @@ def main(argv=None) -> int:
 
     def run():
         res = ng.rollout(params, dist, plant, static=static, steps=args.steps, Ts=cfg.plant.Ts,
-                         dtype=args.dtype)
+                         dtype=args.dtype, smooth=args.smooth)
         jax.block_until_ready(res.metrics)
 
     t0 = time.perf_counter()
@@ -58,6 +60,7 @@ def main(argv=None) -> int:
         "devices": len(jax.devices()),
         "dtype": args.dtype,
         "n_constrained": args.n_constrained,
+        "smooth": args.smooth,
         "compile_s": compile_s,
         "median_s": med,
         "times_s": times,

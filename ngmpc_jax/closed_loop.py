@@ -46,7 +46,9 @@ from .model import Plant, plant_init, plant_output
 from .perturbations import (Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation,
                             perturbed_init, perturbed_measure, perturbed_step)
 
-__all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched"]
+__all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched", "LANES"]
+
+LANES = 8  # the scenario axis is padded to a multiple of this per device (see rollout)
 
 
 class RolloutResult(NamedTuple):
@@ -71,7 +73,7 @@ def _cast(tree, dtype):
 
 def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: Plant, *, static: Static,
             steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic,
-            smooth: bool):
+            smooth: bool, remat: int):
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
     pdt = jnp.dtype(jnp.float64)  # the plant is always simulated in float64 (module docstring)
@@ -94,7 +96,15 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
         return (xp, cs, mc), ((y_true, u) if trajectories else None)
 
     init = (perturbed_init(plant_init(n, pdt), pstatic), controller_init(n + 1, dtype), _m.metrics_init(dtype))
-    (_, _, mc), traj = jax.lax.scan(body, init, jnp.arange(steps, dtype=jnp.int32))
+    ks = jnp.arange(steps, dtype=jnp.int32)
+    if remat and not trajectories and steps % remat == 0 and steps > remat:
+        # Checkpointed blocks of `remat` samples: reverse mode stores one carry per block and
+        # recomputes each block's residuals during the backward pass (memory O(steps / remat)).
+        block = jax.checkpoint(lambda c, kb: (jax.lax.scan(body, c, kb)[0], None))
+        (_, _, mc), _ = jax.lax.scan(block, init, ks.reshape(steps // remat, remat))
+        traj = None
+    else:
+        (_, _, mc), traj = jax.lax.scan(body, init, ks)
     exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
     ys, us = traj if trajectories else (None, None)
     return RolloutResult(exact, smooth, ys, us)
@@ -104,7 +114,8 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
             static: Static, steps: int, Ts: float, band: float = 0.02,
             dtype: str = "float64", trajectories: bool = False, devices=None,
             perturbation: Perturbation | None = None,
-            perturbation_static: PerturbationStatic | None = None, smooth: bool = True) -> RolloutResult:
+            perturbation_static: PerturbationStatic | None = None, smooth: bool = True,
+            remat: int = 0) -> RolloutResult:
     """Run ``B = len(distances_mm)`` closed-loop step responses. See the module docstring.
 
     ``devices`` (default: all of ``jax.devices()``) share the scenario axis;
@@ -115,6 +126,9 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the plant
     step. Metrics are computed on the rod's true position. ``smooth=False`` skips the
     smooth surrogates (left at zero), which cost transcendentals per sample.
+    ``remat = K > 0`` (dividing ``steps``) checkpoints the scan in blocks of ``K`` samples,
+    so that reverse-mode gradients store one loop state per block instead of every
+    sample's residuals (same numbers; see ``benchmarks/gradient.py``).
 
     Inputs are canonicalised to float64 arrays here, so that Python floats,
     NumPy scalars and JAX arrays all hit the same compiled program; the
@@ -139,20 +153,39 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
         raise ValueError("perturbation_static is required with perturbation")
     run = functools.partial(rollout_jit, static=static, steps=int(steps), Ts=float(Ts), band=float(band),
                             dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories),
-                            pstatic=perturbation_static, smooth=bool(smooth))
+                            pstatic=perturbation_static, smooth=bool(smooth), remat=int(remat))
     n_dev = len(jax.devices()) if devices is None else len(devices)
-    if n_dev == 1 or _is_tracer(distances_mm, params):
-        return run(params, distances_mm, plant, perturbation, design_plant)
-    # Shard the scenario axis over the devices (padded to a multiple of their count).
-    n_pad = (-B) % n_dev
-    mesh = sharding.batch_mesh(devices)
+    local = n_dev == 1 or _is_tracer(distances_mm, params)
+    n_pad = padding(B, 1 if local else n_dev)
     batched = {"distances": distances_mm, "perturbation": perturbation}
     shared = {"design_plant": design_plant}
     (batched if params_batched(params) else shared)["params"] = params
     (batched if plant.Ap.ndim == 3 else shared)["plant"] = plant
-    args = {**sharding.shard_batch(sharding.pad_batch(batched, n_pad), mesh), **sharding.replicate(shared, mesh)}
+    batched = sharding.pad_batch(batched, n_pad)
+    if local:
+        args = {**batched, **shared}
+    else:
+        mesh = sharding.batch_mesh(devices)
+        args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
     out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"])
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
+
+
+def padding(B: int, n_dev: int = 1) -> int:
+    """Copies of the last scenario to append so that each device's share is a multiple of
+    :data:`LANES` and not a multiple of 512 (cut off after the run; the numbers do not change).
+
+    Measured with ``benchmarks/gradient.py`` on this project's CPU: XLA vectorises the
+    batched loop body fully only for whole vectors (a reverse-mode gradient over 4095
+    scenarios took 2.1 s, over 4098 0.91 s), and per-device shares that are multiples of 512
+    (arrays of 4 KB multiples) put every loop-state array in the same cache sets: an
+    objective over 4096 scenarios took 0.285 s, over 4104 0.21 s.
+    """
+    per = -(-B // n_dev)
+    per += (-per) % LANES
+    if per % 512 == 0:
+        per += LANES
+    return per * n_dev - B
 
 
 def _is_tracer(*trees) -> bool:
@@ -161,14 +194,15 @@ def _is_tracer(*trees) -> bool:
 
 
 @functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories", "pstatic",
-                                             "smooth"))
+                                             "smooth", "remat"))
 def rollout_jit(params: Params, distances_mm, plant: Plant, perturbation: Perturbation, design_plant: Plant, *,
                 static: Static, steps: int, Ts: float, band: float,
-                dtype: str, trajectories: bool, pstatic: PerturbationStatic, smooth: bool) -> RolloutResult:
+                dtype: str, trajectories: bool, pstatic: PerturbationStatic, smooth: bool,
+                remat: int = 0) -> RolloutResult:
     """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
     p_axis = 0 if params_batched(params) else None
     plant_axis = 0 if plant.Ap.ndim == 3 else None
     fn = functools.partial(_single, design_plant=design_plant, static=static,
                            steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories, pstatic=pstatic, smooth=smooth)
+                           trajectories=trajectories, pstatic=pstatic, smooth=smooth, remat=remat)
     return jax.vmap(fn, in_axes=(p_axis, 0, plant_axis, 0))(params, distances_mm, plant, perturbation)

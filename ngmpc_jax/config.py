@@ -266,6 +266,7 @@ class TuningConfig:
     holdout_seed: int = 1000
     holdout_n: int = 1000
     dtype: str = "float64"
+    checkpoint_every: int = 10
     aggregation: str = "cvar"
     cvar_beta: float = 0.8
     smooth_max_tau: float = 0.1
@@ -709,7 +710,7 @@ def _parse_tuning(raw: dict) -> TuningConfig:
         kw[name] = x
     for name, lo, hi in (("steps", 1, 100_000), ("restarts", 1, 1024), ("patience", 1, 100_000),
                          ("n_plants", 0, 1_000_000), ("holdout_n", 1, 10_000_000),
-                         ("seed", 0, 2**32 - 1), ("holdout_seed", 0, 2**32 - 1)):
+                         ("seed", 0, 2**32 - 1), ("holdout_seed", 0, 2**32 - 1), ("checkpoint_every", 0, 100_000)):
         x = _integer(f"tuning.{name}", s.get(name, getattr(d, name)))
         _check(lo <= x <= hi, f"tuning.{name}", f"in [{lo}, {hi}]", x)
         kw[name] = x

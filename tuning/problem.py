@@ -55,6 +55,7 @@ class TuningProblem:
     static: Static
     steps: int
     dtype: str
+    remat: int = 0
 
     def params(self, theta) -> Params:
         return to_params(theta, self.base, self.space)
@@ -82,7 +83,7 @@ class TuningProblem:
         return rollout(p, data["distances_mm"], data["plant"], data["design_plant"], static=self.static,
                        steps=self.steps, Ts=self.cfg.plant.Ts, band=self.cfg.experiment.settling_band,
                        dtype=self.dtype, perturbation=data["perturbation"], perturbation_static=self.batch.pstatic,
-                       **kw)
+                       **{"remat": self.remat, **kw})
 
     def loss_of_params(self, p: Params, data: dict) -> tuple:
         s = self.settings
@@ -122,8 +123,14 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
             raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
                               f"{src} = {_show(v)}")
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
-    prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, static_from_config(cfg),
-                         cfg.steps if steps is None else int(steps), t.dtype)
+    T = cfg.steps if steps is None else int(steps)
+    # Checkpointed scan blocks (see ngmpc_jax.closed_loop.rollout): on the paper's problem a
+    # reverse-mode step took 0.14 s with blocks of 10 samples and 0.20 s without, and at
+    # 4096 scenarios peak memory fell from 2.8 GB to 0.9 GB (benchmarks/gradient.py).
+    k = t.checkpoint_every
+    remat = k if k and T % k == 0 and T > k else 0
+    prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, static_from_config(cfg), T, t.dtype,
+                         remat)
     try:
         prob.theta0()
     except ValueError as exc:

@@ -12,11 +12,12 @@ numbers) and the loop long (2000 samples x hundreds of scenarios). Forward mode
 (``jax.jacfwd``: 8 tangents carried through the scan) needs no ``(T, B)`` tape;
 reverse mode (``jax.value_and_grad``) stores the scan's residuals and runs the loop
 backwards once. Measured on the paper's problem (``benchmarks/tuning.py``: 99 scenarios,
-4 restarts), reverse mode costs 4.3x a plain objective evaluation and forward mode with 8
-tangents 9.0x,
+4 restarts), reverse mode costs 4.4x a plain objective evaluation and forward mode with 8
+tangents 10.5x,
 so ``tuning.gradient = "auto"`` uses reverse mode, and forward mode only for up to
-``_FORWARD_MAX_PARAMS`` tuned numbers. The tape of 2000 samples x a few hundred
-scenarios is a few hundred MB; no ``jax.checkpoint`` is needed at these sizes.
+``_FORWARD_MAX_PARAMS`` tuned numbers. The scan is checkpointed in blocks of
+``tuning.checkpoint_every`` samples (:func:`ngmpc_jax.closed_loop.rollout`), which made
+reverse mode both faster and 3x leaner in memory.
 """
 
 from __future__ import annotations
