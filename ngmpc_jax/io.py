@@ -9,7 +9,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_dir", "write_json", "atomic_write_text"]
+__all__ = ["atomic_dir", "write_json", "atomic_write_text", "write_comparison"]
 
 
 @contextlib.contextmanager
@@ -51,3 +51,18 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
+def write_comparison(folder: str | Path, columns, rows) -> None:
+    """``comparison.csv`` and ``comparison.md`` (a Markdown table) of ``rows`` in ``folder``."""
+    import csv
+    import io
+
+    folder = Path(folder)
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([list(columns), *rows])
+    atomic_write_text(folder / "comparison.csv", buf.getvalue())
+    fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    md = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    md += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
+    atomic_write_text(folder / "comparison.md", "\n".join(md) + "\n")

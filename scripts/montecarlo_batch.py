@@ -12,8 +12,6 @@ reported with its one-line error and skipped; the exit code is then 2.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import sys
 from pathlib import Path
 
@@ -31,7 +29,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import ngmpc_jax as ng
-    from ngmpc_jax.io import atomic_dir, write_json
+    from ngmpc_jax.io import atomic_dir, write_comparison, write_json
     from tuning.montecarlo import run_montecarlo, summarise
 
     configs = sorted(Path(args.config_dir).glob("*.toml"))
@@ -59,13 +57,7 @@ def main(argv=None) -> int:
                              m["steady_state_error_mm"]["p95"]])
                 print(f"{path.stem:>20} {ctrl:>8}: failure rate {100 * s['failure_rate']:.2f} %, "
                       f"settling p95 {m['settling_time_s']['p95']} s", flush=True)
-        buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerows([COLUMNS, *rows])
-        (tmp / "comparison.csv").write_text(buf.getvalue())
-        fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
-        md = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-        md += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
-        (tmp / "comparison.md").write_text("\n".join(md) + "\n")
+        write_comparison(tmp, COLUMNS, rows)
     print(f"wrote {args.out}/comparison.csv and comparison.md")
     return rc
 

@@ -15,8 +15,6 @@ the exit code is then 2.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import sys
 from pathlib import Path
 
@@ -36,7 +34,7 @@ def main(argv=None) -> int:
 
     use_host_devices()
     import ngmpc_jax as ng
-    from ngmpc_jax.io import atomic_dir
+    from ngmpc_jax.io import atomic_dir, write_comparison
     from tuning.report import summary_line, write_tune_outputs
     from tuning.tune import tune
 
@@ -64,13 +62,7 @@ def main(argv=None) -> int:
                          out.certification["certified"], float(p.k), float(p.e_max), float(p.R), float(p.alpha),
                          " ".join(f"{float(x):.4g}" for x in p.poles), out.timing["total_s"]])
             print(f"{path.stem}: {summary_line(out, str(Path(args.out) / path.stem))}", flush=True)
-        buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerows([COLUMNS, *rows])
-        (tmp / "comparison.csv").write_text(buf.getvalue())
-        fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
-        md = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-        md += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
-        (tmp / "comparison.md").write_text("\n".join(md) + "\n")
+        write_comparison(tmp, COLUMNS, rows)
     print(f"wrote {args.out}/comparison.csv and comparison.md")
     return rc
 

@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ngmpc_jax.config import TuningWeights
 from ngmpc_jax.nonlinear_gain import k_nl_max
 
 __all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggregate", "noise_gain",
@@ -53,15 +54,8 @@ __all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggreg
 AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
 
-@dataclasses.dataclass(frozen=True)
-class LossWeights:
-    itae: float = 1.0
-    overshoot: float = 0.1
-    settling: float = 1.0
-    effort: float = 0.0
-    chatter: float = 0.01
-    noise: float = 0.1
-    stability: float = 10.0
+# The weights are the config's [tuning.weights] (one definition, with its defaults and checks).
+LossWeights = TuningWeights
 
 
 @dataclasses.dataclass(frozen=True)

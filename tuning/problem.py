@@ -20,7 +20,7 @@ from ngmpc_jax.config import Config, ConfigError
 from ngmpc_jax.design import Params, Static, make_design, params_from_config, static_from_config
 
 from .batch import TuningBatch, make_batch
-from .objective import (LossWeights, ObjectiveSettings, Terms, aggregate, noise_gain, scenario_loss,
+from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, scenario_loss,
                         stability_penalty, stability_radii)
 from .params import TuningSpace, to_params, to_theta
 
@@ -33,8 +33,7 @@ def objective_settings(cfg: Config) -> ObjectiveSettings:
     noise = pc.get("noise_std_mm")
     enc = pc.get("encoder_mm")
     sigma = math.hypot(noise.support_max() if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
-    w = LossWeights(**dataclasses.asdict(t.weights))
-    return ObjectiveSettings(weights=w, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
+    return ObjectiveSettings(weights=t.weights, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
                              smooth_max_tau=t.smooth_max_tau, spectral_radius_margin=t.spectral_radius_margin,
                              knl_margin=t.knl_margin, noise_std_mm=sigma)
 
