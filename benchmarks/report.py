@@ -91,9 +91,12 @@ _MISS_NOTES = {
         "is above the hand-written C yardstick (first target), so 1e4x would need a loop about twice as fast as "
         "that C program on this machine.",
     "rollout n_c 3 / rollout n_c 1":
-        "Under `vmap` the QP's `lax.while_loop` runs until the last scenario of the batch has converged, for every "
-        "scenario: while any step response is at a limit (the whole rise), each sample pays the slowest "
-        "scenario's iteration count of masked Cholesky solves. n_c = 1 is a clip.",
+        "Profile (B 16384, float32): with steps of 1-2 mm, where no limit is ever reached and the search runs no "
+        "iteration, n_c = 3 still ran at 5.7e7 against 1.8e8 for n_c = 1; replacing the search by its unconstrained "
+        "answer gave 1.66e8. So the cost is the control flow itself: a `lax.while_loop` inside the scanned body "
+        "splits XLA's fused loop body into several kernels every sample, iterations or not. Skipping the search for "
+        "the whole batch with a `lax.cond` (a `custom_vmap` rule) measured the same (5.9e7), since the `cond` splits "
+        "the body too. With the limits active (the rise), the loop also runs until the slowest scenario converges.",
     "reverse-mode gradient / objective":
         "Across runs on this VM the ratio measured 3.2x to 4.3x (the objective's own time varies by 40 %). "
         "The checkpointed backward pass recomputes each 10-sample block (1x) and runs the transposed loop body "
