@@ -170,9 +170,8 @@ def check_document(doc, text: str | None = None) -> None:
 def _check_numbers(doc: dict) -> None:
     Ts = _num("sample_time_s", doc["sample_time_s"])
     _rule(Ts > 0, "sample_time_s", "> 0", Ts)
-    Ap = np.asarray(doc["plant"]["Ap"], dtype=object)
     n = len(doc["plant"]["Ap"]) if isinstance(doc["plant"]["Ap"], list) else 0
-    _rule(n >= 1, "plant.Ap", "a non-empty square matrix", Ap.shape)
+    _rule(n >= 1, "plant.Ap", "a non-empty square matrix", doc["plant"]["Ap"])
     na = n + 1
     _arr("plant.Ap", doc["plant"]["Ap"], (n, n))
     _arr("plant.Bp", doc["plant"]["Bp"], (n,))
@@ -211,7 +210,8 @@ def _check_numbers(doc: dict) -> None:
     _rule(q["method"] == "primal-active-set", "mpc.qp.method", "'primal-active-set'", q["method"])
     it = _int("mpc.qp.max_iterations", q["max_iterations"])
     _rule(it >= 1, "mpc.qp.max_iterations", ">= 1", it)
-    _num("mpc.qp.tolerance", q["tolerance"])
+    tol = _num("mpc.qp.tolerance", q["tolerance"])
+    _rule(0 < tol < 1e-3, "mpc.qp.tolerance", "in (0, 1e-3)", tol)
     P = m + (m - 1 if (mp["du_min"] is not None or mp["du_max"] is not None) else 0)
     _arr("mpc.qp.G", q["G"], (P, N))
     _arr("mpc.qp.W", q["W"], (N, P))

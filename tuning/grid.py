@@ -106,8 +106,8 @@ def _evaluator(prob: TuningProblem):
     os_lim = cfg.montecarlo.overshoot_limit_pct
 
     def one(p, data):
-        loss, terms = prob.loss_of_params(p, data)
-        m = prob.rollout(p, data, smooth=False).metrics
+        loss, terms, res = prob.evaluate(p, data)
+        m = res.metrics
         ts = jnp.where(jnp.isnan(m.settling_time_s), T, m.settling_time_s)
         os = m.overshoot_pct
         finite = jnp.isfinite(m.overshoot_pct) & jnp.isfinite(m.max_abs_u_pwm)

@@ -32,7 +32,7 @@ def objective_settings(cfg: Config) -> ObjectiveSettings:
     pc = cfg.perturbations
     noise = pc.get("noise_std_mm")
     enc = pc.get("encoder_mm")
-    sigma = math.hypot(noise.support_max() if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
+    sigma = math.hypot(noise.value if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
     return ObjectiveSettings(weights=t.weights, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
                              smooth_max_tau=t.smooth_max_tau, spectral_radius_margin=t.spectral_radius_margin,
                              knl_margin=t.knl_margin, noise_std_mm=sigma)
@@ -85,6 +85,13 @@ class TuningProblem:
                        **{"remat": self.remat, **kw})
 
     def loss_of_params(self, p: Params, data: dict) -> tuple:
+        """``(objective, Terms)`` of physical parameters ``p``."""
+        loss, terms, _ = self.evaluate(p, data)
+        return loss, terms
+
+    def evaluate(self, p: Params, data: dict) -> tuple:
+        """``(objective, Terms, RolloutResult)``: the objective and the rollout it came from
+        (whose exact metrics the grid search reports)."""
         s = self.settings
         b = self.batch
         res = self.rollout(p, data)
@@ -96,7 +103,7 @@ class TuningProblem:
         u_std = s.noise_std_mm * noise_gain(b.design_plant, design)
         noise = s.weights.noise * 100.0 * u_std / 255.0
         loss = perf + noise + pen
-        return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std)
+        return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std), res
 
     def certified(self, terms: Terms):
         """Traceable: nominal radius and k_nl margin both met (see :mod:`tuning.objective`)."""

@@ -79,8 +79,8 @@ class TuneOutcome:
     param_history: np.ndarray     # (steps, restarts, len(names)) physical values per step
 
 
-def _terms(prob: TuningProblem, p: Params) -> dict:
-    loss, terms = jax.jit(prob.loss_of_params)(p, prob.data())
+def _terms(fn, prob: TuningProblem, p: Params) -> dict:
+    loss, terms = fn(p, prob.data())
     return {k: float(v) for k, v in terms._asdict().items()}
 
 
@@ -117,7 +117,8 @@ def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, l
     cert0 = certify(cfg, prob.base)
     cert = certify(cfg, tuned)
     tuned_cfg = with_params(cfg, tuned)
-    obj0, obj1 = _terms(prob, prob.base), _terms(prob, tuned)
+    terms_of = jax.jit(prob.loss_of_params)  # one compile for both
+    obj0, obj1 = _terms(terms_of, prob, prob.base), _terms(terms_of, prob, tuned)
     t_cert = time.perf_counter() - t1
     before = after = None
     t2 = time.perf_counter()
