@@ -40,7 +40,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="run the step experiments of the config")
     _add_common(p)
-    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc"])
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc", "pi", "pfc-o"],
+                   help="pi and pfc-o are the paper's baselines ([pi], [pfc_o]; jax engine only)")
     p.add_argument("--engine", default="jax", choices=["jax", "realtime"],
                    help="jax: batched JAX rollout; realtime: the NumPy + piqp controller in a plain loop")
     p.add_argument("--distance", dest="distances", action="append", type=float, metavar="MM",

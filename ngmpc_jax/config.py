@@ -13,6 +13,8 @@ A config file has the sections of the paper's Table 1
                        (a number, or {dist = "fixed" | "uniform" | "normal" | "lognormal" | "choice", ...}),
                        pwm_quantise, end_stops
     [montecarlo]       optional: overshoot_limit_pct, chunk_size, envelope_scenarios, dtype
+    [pi]               optional: kp, ki, anti_windup ("clamping" | "back-calculation"), kaw (the PI baseline)
+    [pfc_o]            optional: clrt_s, coincidence (samples), observer_poles (n) (the PFC-O baseline)
     [tuning]           optional: what ``ngmpc tune`` and ``ngmpc grid`` tune, within which bounds,
                        with which optimiser, objective and margins; sub-tables
                        [tuning.weights] and [tuning.grid] (see :class:`TuningConfig`)
@@ -43,6 +45,8 @@ __all__ = [
     "MonteCarloConfig",
     "TuningConfig",
     "TuningWeights",
+    "PIConfig",
+    "PFCOConfig",
     "GridConfig",
     "GridAxis",
     "TUNABLE",
@@ -191,6 +195,25 @@ TUNABLE = ("k", "e_max", "R", "alpha", "poles")
 
 
 @dataclasses.dataclass(frozen=True)
+class PIConfig:
+    """The PI baseline (the paper gives no gains; these are starting points, not the paper's)."""
+
+    kp: float = 5.0                  # PWM counts per mm
+    ki: float = 1.0                  # PWM counts per (mm s)
+    anti_windup: str = "clamping"    # or "back-calculation"
+    kaw: float = 1.0                 # back-calculation gain, 1/s
+
+
+@dataclasses.dataclass(frozen=True)
+class PFCOConfig:
+    """The PFC-O baseline (the paper gives no parameters; starting points, not the paper's)."""
+
+    clrt_s: float = 0.5                                # closed-loop response time, s
+    coincidence: tuple[int, ...] = (10,)               # coincidence points, samples
+    observer_poles: tuple[float, ...] = (0.5, 0.55, 0.6)  # internal-model observer, one per plant state
+
+
+@dataclasses.dataclass(frozen=True)
 class TuningWeights:
     """Weights of the tuning objective's terms (see :mod:`tuning.objective`)."""
 
@@ -286,6 +309,8 @@ class Config:
     perturbations: PerturbationsConfig = PerturbationsConfig()
     montecarlo: MonteCarloConfig = MonteCarloConfig()
     tuning: TuningConfig = TuningConfig()
+    pi: PIConfig = PIConfig()
+    pfc_o: PFCOConfig = PFCOConfig()
     source: str = "<dict>"
 
     @property
@@ -303,6 +328,8 @@ _SECTIONS: dict[str, type] = {
     "perturbations": PerturbationsConfig,
     "montecarlo": MonteCarloConfig,
     "tuning": TuningConfig,
+    "pi": PIConfig,
+    "pfc_o": PFCOConfig,
 }
 # Sections later issues add; accepted and kept verbatim so a config written for a
 # newer feature still loads for the commands that do not use it.
@@ -732,6 +759,54 @@ def _parse_tuning(raw: dict) -> TuningConfig:
     return TuningConfig(**kw)
 
 
+def _parse_pi(raw: dict) -> PIConfig:
+    s = _section(raw, "pi", required=False)
+    d = PIConfig()
+    kw = {}
+    for key in ("kp", "ki", "kaw"):
+        v = _number(f"pi.{key}", s.get(key, getattr(d, key)))
+        _check(v >= 0, f"pi.{key}", ">= 0", v)
+        kw[key] = v
+    kw["anti_windup"] = _choice("pi.anti_windup", s.get("anti_windup", d.anti_windup), ("clamping", "back-calculation"))
+    return PIConfig(**kw)
+
+
+def _parse_pfc_o(raw: dict, plant: PlantConfig) -> PFCOConfig:
+    s = _section(raw, "pfc_o", required=False)
+    d = PFCOConfig()
+    clrt = _number("pfc_o.clrt_s", s.get("clrt_s", d.clrt_s))
+    _check(clrt > 0, "pfc_o.clrt_s", "> 0 s", clrt)
+    h = s.get("coincidence", list(d.coincidence))
+    h = [h] if isinstance(h, int) and not isinstance(h, bool) else h
+    if not isinstance(h, list) or not h:
+        raise ConfigError(f"pfc_o.coincidence must be a non-empty list of samples, got {_fmt(h)}")
+    hs = tuple(_integer(f"pfc_o.coincidence[{i}]", x) for i, x in enumerate(h))
+    for i, x in enumerate(hs):
+        _check(1 <= x <= 1000, f"pfc_o.coincidence[{i}]", "in [1, 1000] samples", x)
+    if len(set(hs)) != len(hs):
+        raise ConfigError("pfc_o.coincidence must not repeat a point")
+    # The step response must be non-zero at some coincidence point, or no input moves the model there.
+    Ap, Bp, Cp = (np.asarray(x, np.float64) for x in (plant.Ap, plant.Bp, plant.Cp))
+    step, M, S = 0.0, np.eye(len(Ap)), []
+    for k in range(1, max(hs) + 1):
+        step = step + Cp @ M @ Bp
+        M = Ap @ M
+        if k in hs:
+            S.append(step)
+    if max(abs(x) for x in S) <= 1e-12:
+        raise ConfigError(f"pfc_o.coincidence: the model's step response is zero at {list(hs)} samples "
+                          "(its relative degree); choose later points")
+    n = len(plant.Ap)
+    poles = _vector("pfc_o.observer_poles", s.get("observer_poles", list(d.observer_poles)))
+    if len(poles) != n:
+        raise ConfigError(f"pfc_o.observer_poles must have one pole per plant state ({n}), got {len(poles)}")
+    for i, p in enumerate(poles):
+        _check(abs(p) < 1.0, f"pfc_o.observer_poles[{i}]", "inside the open unit disk (|p| < 1)", p)
+    if len(set(poles)) != len(poles):
+        raise ConfigError("pfc_o.observer_poles must be distinct")
+    return PFCOConfig(clrt_s=clrt, coincidence=tuple(sorted(hs)), observer_poles=poles)
+
+
 def parse_config(raw: dict, source: str = "<dict>") -> Config:
     """Validate a raw TOML dictionary into a :class:`Config`."""
     if not isinstance(raw, dict):
@@ -748,7 +823,8 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
     exp = _parse_experiment(raw, plant.stroke_mm, plant.Ts)
     cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
                  experiment=exp, perturbations=_parse_perturbations(raw),
-                 montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), source=source)
+                 montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), pi=_parse_pi(raw),
+                 pfc_o=_parse_pfc_o(raw, plant), source=source)
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg

@@ -24,7 +24,7 @@ from .stability import closed_loop_matrix, knl_stability_bound, perturbed_loop_s
 
 __all__ = ["design_summary", "simulate", "CONTROLLERS", "ENGINES"]
 
-CONTROLLERS = ("ng-cmpc", "cmpc")
+CONTROLLERS = ("ng-cmpc", "cmpc", "pi", "pfc-o")
 ENGINES = ("jax", "realtime")
 
 
@@ -114,12 +114,17 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         if not (0.0 < x <= cfg.plant.stroke_mm) or not math.isfinite(x):
             raise ConfigError(f"--distance must be in (0, {cfg.plant.stroke_mm:g}] mm (the stroke), got {x:g}")
     if engine == "realtime":
+        if controller in ("pi", "pfc-o"):
+            raise ConfigError(f"--engine realtime runs NG-CMPC and CMPC only, not {controller}")
         return _simulate_realtime(cfg, controller, dist, trajectories)
     plant = plant_from_config(cfg.plant)
-    res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
-                  plant, static=static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
-                  band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
-                  trajectories=trajectories)
+    if controller in ("pi", "pfc-o"):
+        res = _baseline(cfg, controller, dist, trajectories)
+    else:
+        res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
+                      plant, static=static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
+                      band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
+                      trajectories=trajectories)
     results = []
     for i, r in enumerate(dist):
         row = {"distance_mm": float(r)}
@@ -130,6 +135,16 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
             row["u_pwm"] = np.asarray(res.us[i], np.float64).tolist()
         results.append(row)
     return {"controller": controller, "results": results}
+
+
+def _baseline(cfg: Config, controller: str, dist: list, trajectories: bool):
+    from .baselines import baseline_rollout, pfc_params_from_config, pi_params_from_config
+
+    params = pi_params_from_config(cfg) if controller == "pi" else pfc_params_from_config(cfg)
+    return baseline_rollout(controller, params, jnp.asarray(dist, jnp.float64), plant_from_config(cfg.plant),
+                            steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min,
+                            u_max=cfg.mpc.u_max, coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
+                            dtype=cfg.experiment.dtype, trajectories=trajectories)
 
 
 def _simulate_realtime(cfg: Config, controller: str, dist: list, trajectories: bool) -> dict:

@@ -1,0 +1,117 @@
+"""PI and PFC-O baselines against plain NumPy loops of the same laws, and PFC-O's
+coincidence-point algebra against its closed form on a first-order model."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+
+import ngmpc_jax as ng
+from ngmpc_jax.baselines import PFCParams, PIParams, baseline_rollout, pfc_design
+from ngmpc_jax.config import ConfigError, load_config
+
+from .conftest import PAPER
+
+
+def _pi_numpy(Ap, Bp, Cp, r, steps, kp, ki, kaw, anti_windup, Ts, u_min=-255.0, u_max=255.0):
+    xp, I = np.zeros(Ap.shape[0]), 0.0
+    ys, us = [], []
+    for _ in range(steps):
+        y = float(Cp.ravel() @ xp)
+        e = r - y
+        v = kp * e + I
+        u = min(max(v, u_min), u_max)
+        if anti_windup == "clamping":
+            if not ((v > u_max and e > 0) or (v < u_min and e < 0)):
+                I += ki * Ts * e
+        else:
+            I += Ts * (ki * e + kaw * (u - v))
+        xp = Ap @ xp + Bp.ravel() * u
+        ys.append(y)
+        us.append(u)
+    return np.array(ys), np.array(us)
+
+
+def _pfc_numpy(Ap, Bp, Cp, r, steps, clrt, hs, poles, Ts, u_min=-255.0, u_max=255.0):
+    """Richalet's PFC with an observer, written out with matrix powers."""
+    n = Ap.shape[0]
+    L = scipy.signal.place_poles(Ap.T, Cp.reshape(-1, 1), poles).gain_matrix.ravel()
+    lam = math.exp(-3 * Ts / clrt)
+    F = [Cp.ravel() @ np.linalg.matrix_power(Ap, h) for h in hs]
+    S = [sum(float(Cp.ravel() @ np.linalg.matrix_power(Ap, i) @ Bp.ravel()) for i in range(h)) for h in hs]
+    xp, xm = np.zeros(n), np.zeros(n)
+    ys, us = [], []
+    for _ in range(steps):
+        y = float(Cp.ravel() @ xp)
+        ym = float(Cp.ravel() @ xm)
+        num = sum(s * (ym + (1 - lam**h) * (r - y) - f @ xm) for s, f, h in zip(S, F, hs))
+        u = min(max(num / sum(s * s for s in S), u_min), u_max)
+        xm = Ap @ xm + Bp.ravel() * u + L * (y - ym)
+        xp = Ap @ xp + Bp.ravel() * u
+        ys.append(y)
+        us.append(u)
+    return np.array(ys), np.array(us)
+
+
+@pytest.mark.parametrize("anti_windup", ["clamping", "back-calculation"])
+def test_pi_against_numpy_loop(paper_cfg, anti_windup):
+    plant = ng.plant_from_config(paper_cfg.plant)
+    p = PIParams(3.0, 2.0, 0.5)
+    res = baseline_rollout("pi", p, [40.0, 150.0], plant, steps=800, Ts=0.01, anti_windup=anti_windup, trajectories=True)
+    Ap, Bp, Cp = (np.asarray(x) for x in plant)
+    for i, r in enumerate([40.0, 150.0]):
+        ys, us = _pi_numpy(Ap, Bp, Cp, r, 800, 3.0, 2.0, 0.5, anti_windup, 0.01)
+        np.testing.assert_allclose(np.asarray(res.ys[i]), ys, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(res.us[i]), us, atol=1e-9)
+    assert np.any(np.abs(us) == 255.0)  # at 150 mm the limit was hit: the anti-windup branch ran
+
+
+def test_pfc_against_numpy_loop(paper_cfg):
+    plant = ng.plant_from_config(paper_cfg.plant)
+    hs, poles = (8, 15), (0.4, 0.5, 0.6)
+    res = baseline_rollout("pfc-o", PFCParams(0.4, jnp.asarray(poles)), [60.0, 150.0], plant, steps=600, Ts=0.01,
+                           coincidence=hs, trajectories=True)
+    Ap, Bp, Cp = (np.asarray(x) for x in plant)
+    for i, r in enumerate([60.0, 150.0]):
+        ys, us = _pfc_numpy(Ap, Bp, Cp, r, 600, 0.4, hs, poles, 0.01)
+        np.testing.assert_allclose(np.asarray(res.us[i]), us, atol=1e-7, rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(res.ys[i]), ys, atol=1e-9)
+
+
+def test_pfc_closed_form_on_a_first_order_model():
+    """First-order model y(k+1) = a y + b u, perfect model: S_h = b (1 - a^h) / (1 - a), free response
+    a^h y, so PFC's u places the model exactly on the reference trajectory at h, and with h = 1 the
+    loop follows y(k) - r = lambda^k (y(0) - r) exactly (no limits)."""
+    a, b, Ts, clrt = 0.95, 0.02, 0.01, 0.3
+    plant = ng.Plant(jnp.array([[a]]), jnp.array([[b]]), jnp.array([[1.0]]))
+    lam = math.exp(-3 * Ts / clrt)
+    for h in (1, 4):
+        d = pfc_design(plant, PFCParams(jnp.asarray(clrt), jnp.array([0.3])), (h,), Ts)
+        assert float(d.S[0]) == pytest.approx(b * (1 - a**h) / (1 - a), rel=1e-12)
+        assert float(d.F[0, 0]) == pytest.approx(a**h, rel=1e-12)
+        assert float(d.gain[0]) == pytest.approx(1 - lam**h, rel=1e-12)
+    res = baseline_rollout("pfc-o", PFCParams(clrt, jnp.array([0.3])), [1.0], plant, steps=60, Ts=Ts,
+                           coincidence=(1,), u_min=-1e9, u_max=1e9, trajectories=True)
+    k = np.arange(60)
+    np.testing.assert_allclose(np.asarray(res.ys[0]), 1.0 - lam**k, atol=1e-12)
+
+
+def test_simulate_baselines_cli_and_config_errors(tmp_path):
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    for ctrl in ("pi", "pfc-o"):
+        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
+                           capture_output=True, text=True, cwd=ROOT)
+        assert p.returncode == 0, p.stderr
+        assert '"controller": "%s"' % ctrl in p.stdout
+    with pytest.raises(ConfigError, match="pfc_o.coincidence: the model's step response is zero"):
+        load_config(PAPER, ["pfc_o.coincidence=[1, 2]"])
+    with pytest.raises(ConfigError, match="pi.kp must be >= 0, got -1"):
+        load_config(PAPER, ["pi.kp=-1"])
+    with pytest.raises(ConfigError, match="pfc_o.observer_poles must have one pole per plant state"):
+        load_config(PAPER, ["pfc_o.observer_poles=[0.5]"])
