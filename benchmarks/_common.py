@@ -44,3 +44,14 @@ def emit(out: dict, as_json: bool, text: str) -> int:
 
     print(json.dumps(out) if as_json else text)
     return 0
+
+
+def paper_design(config: str, overrides: list[str] | None = None):
+    """``(cfg, plant, params, static, design)`` of a config (NG-CMPC), for the benchmarks."""
+    import ngmpc_jax as ng
+
+    cfg = ng.load_config(config, overrides or [])
+    plant = ng.plant_from_config(cfg.plant)
+    params = ng.params_from_config(cfg)
+    static = ng.static_from_config(cfg)
+    return cfg, plant, params, static, ng.make_design(plant, params, static)

@@ -16,7 +16,7 @@ import math
 import sys
 import time
 
-from ._common import emit, machine
+from ._common import emit, machine, paper_design
 
 
 def main(argv=None) -> int:
@@ -31,13 +31,9 @@ def main(argv=None) -> int:
     import numpy as np
     import qpsolvers
 
-    import ngmpc_jax as ng
     from ngmpc_jax.realtime import PIQP_SETTINGS
 
-    cfg = ng.load_config(args.config, [f"mpc.n_constrained={args.n_constrained}"])
-    plant = ng.plant_from_config(cfg.plant)
-    params = ng.params_from_config(cfg)
-    d = ng.make_design(plant, params, ng.static_from_config(cfg))
+    cfg, plant, params, _, d = paper_design(args.config, [f"mpc.n_constrained={args.n_constrained}"])
     A, B, Ko = np.asarray(d.A), np.asarray(d.B).ravel(), np.asarray(d.K_obs)
     Om, Psi, L0, M = np.asarray(d.Omega), np.asarray(d.Psi), np.asarray(d.L0), np.asarray(d.M)
     Ap, Bp, Cp = np.asarray(plant.Ap), np.asarray(plant.Bp).ravel(), np.asarray(plant.Cp).ravel()

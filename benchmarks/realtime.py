@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from ._common import emit, machine
+from ._common import emit, machine, paper_design
 
 
 def main(argv=None) -> int:
@@ -27,14 +27,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    import ngmpc_jax as ng
     from ngmpc_jax.realtime import RealtimeController
 
-    cfg = ng.load_config(args.config, [f"mpc.n_constrained={args.n_constrained}"])
-    plant = ng.plant_from_config(cfg.plant)
-    params = ng.params_from_config(cfg)
-    static = ng.static_from_config(cfg)
-    ctl = RealtimeController.from_design(ng.make_design(plant, params, static), params, static)
+    cfg, plant, params, static, design = paper_design(args.config, [f"mpc.n_constrained={args.n_constrained}"])
+    ctl = RealtimeController.from_design(design, params, static)
     Ap, Bp, Cp = (np.asarray(x, dtype=float) for x in plant)
     Bp, Cp = Bp.ravel(), Cp.ravel()
     refs = [40.0, 160.0, 90.0, 20.0, 120.0]
