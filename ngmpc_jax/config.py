@@ -782,7 +782,7 @@ def _parse_pfc_o(raw: dict, plant: PlantConfig) -> PFCOConfig:
         raise ConfigError(f"pfc_o.coincidence must be a non-empty list of samples, got {_fmt(h)}")
     hs = tuple(_integer(f"pfc_o.coincidence[{i}]", x) for i, x in enumerate(h))
     for i, x in enumerate(hs):
-        _check(1 <= x <= 1000, f"pfc_o.coincidence[{i}]", "in [1, 1000] samples", x)
+        _check(1 <= x <= 200, f"pfc_o.coincidence[{i}]", "in [1, 200] samples (the design unrolls the horizon)", x)
     if len(set(hs)) != len(hs):
         raise ConfigError("pfc_o.coincidence must not repeat a point")
     # The step response must be non-zero at some coincidence point, or no input moves the model there.
