@@ -1,8 +1,8 @@
 """The paper's baselines, PI and PFC-O, as ``init``/``step`` laws and a batched rollout.
 
 Both run against the same plant as NG-CMPC (:mod:`ngmpc_jax.model`, simulated in
-float64), with the same streaming metrics (:mod:`ngmpc_jax.metrics`), one scenario per
-distance. The paper gives no parameters for either; the defaults of ``[pi]`` and
+float64, optionally perturbed as in :mod:`ngmpc_jax.perturbations`), with the same streaming
+metrics (:mod:`ngmpc_jax.metrics`), one scenario per distance. The paper gives no parameters for either; the defaults of ``[pi]`` and
 ``[pfc_o]`` in :mod:`ngmpc_jax.config` are starting points, not the paper's.
 
 PI (discrete, positional), at sample ``k`` with ``e = r - y(k)``::
@@ -42,9 +42,11 @@ import jax.numpy as jnp
 
 from . import metrics as _m
 from ._soa import dot, matvec, split
-from .closed_loop import RolloutResult
-from .model import Plant, plant_init, plant_output, plant_step
+from .closed_loop import _FLOAT_FIELDS, RolloutResult
+from .model import Plant, plant_init, plant_output
 from .observer import observer_gain
+from .perturbations import (Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_init,
+                            perturbed_measure, perturbed_step)
 
 __all__ = ["PIParams", "PFCParams", "pi_params_from_config", "pfc_params_from_config", "pfc_design",
            "baseline_rollout", "BASELINES"]
@@ -128,10 +130,13 @@ def _pfc_step(d: PFCDesign, plant_split: Plant, u_min: float, u_max: float, xm: 
     return xm, u
 
 
-def _single(params, r, plant: Plant, *, kind: str, coincidence: tuple, anti_windup: str, u_min: float,
-            u_max: float, steps: int, Ts: float, band: float, dtype, trajectories: bool):
+def _single(params, r, pert: Perturbation, plant: Plant, *, kind: str, coincidence: tuple, anti_windup: str,
+            u_min: float, u_max: float, steps: int, Ts: float, band: float, dtype, trajectories: bool,
+            pstatic: PerturbationStatic):
     f64 = jnp.dtype(jnp.float64)
     pl = Plant(*(split(jnp.asarray(x, f64)) for x in plant))
+    pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(f64) for f in _FLOAT_FIELDS})
+    inv_q = encoder_inverse(pert.encoder_mm)
     n = len(pl.Ap)
     ss = _m.ss_window_samples(Ts, steps)
     r = jnp.asarray(r, dtype)
@@ -145,16 +150,19 @@ def _single(params, r, plant: Plant, *, kind: str, coincidence: tuple, anti_wind
 
     def body(carry, k):
         xp, c, u_prev, mc = carry
-        y = plant_output(pl, xp).astype(dtype)
+        y_rod = plant_output(pl, xp.plant)
+        y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
         if kind == "pi":
             c, u = _pi_step(p, anti_windup, u_min, u_max, Ts, c, y, r)
         else:
             c, u = _pfc_step(d, pm, u_min, u_max, c, y, r)
-        xp = plant_step(pl, xp, u.astype(f64))
-        mc = _m.metrics_update(mc, y, u, u - u_prev, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
-        return (xp, c, u, mc), ((y, u) if trajectories else None)
+        xp = perturbed_step(pl, pert, pstatic, xp, u.astype(f64))
+        # Metrics are of the rod's true position, as in the NG-CMPC rollout.
+        y_true = y_rod.astype(dtype)
+        mc = _m.metrics_update(mc, y_true, u, u - u_prev, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
+        return (xp, c, u, mc), ((y_true, u) if trajectories else None)
 
-    init = (plant_init(n, f64), c0, jnp.zeros((), dtype), _m.metrics_init(dtype))
+    init = (perturbed_init(plant_init(n, f64), pstatic), c0, jnp.zeros((), dtype), _m.metrics_init(dtype))
     (_, _, _, mc), traj = jax.lax.scan(body, init, jnp.arange(steps, dtype=jnp.int32))
     exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
     ys, us = traj if trajectories else (None, None)
@@ -162,26 +170,39 @@ def _single(params, r, plant: Plant, *, kind: str, coincidence: tuple, anti_wind
 
 
 @functools.partial(jax.jit, static_argnames=("kind", "coincidence", "anti_windup", "u_min", "u_max", "steps", "Ts",
-                                             "band", "dtype", "trajectories"))
-def _rollout_jit(params, distances_mm, plant, *, kind, coincidence, anti_windup, u_min, u_max, steps, Ts, band, dtype,
-                 trajectories):
+                                             "band", "dtype", "trajectories", "pstatic"))
+def _rollout_jit(params, distances_mm, perturbation, plant, *, kind, coincidence, anti_windup, u_min, u_max, steps, Ts,
+                 band, dtype, trajectories, pstatic):
     fn = functools.partial(_single, plant=plant, kind=kind, coincidence=coincidence, anti_windup=anti_windup,
                            u_min=u_min, u_max=u_max, steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories)
-    return jax.vmap(fn, in_axes=(None, 0))(params, distances_mm)
+                           trajectories=trajectories, pstatic=pstatic)
+    return jax.vmap(fn, in_axes=(None, 0, 0))(params, distances_mm, perturbation)
 
 
 def baseline_rollout(kind: str, params, distances_mm, plant: Plant, *, steps: int, Ts: float, band: float = 0.02,
                      u_min: float = -255.0, u_max: float = 255.0, coincidence: tuple = (10,),
-                     anti_windup: str = "clamping", dtype: str = "float64",
-                     trajectories: bool = False) -> RolloutResult:
-    """Step responses of the nominal plant under ``kind`` (``"pi"`` or ``"pfc-o"``), one per distance."""
+                     anti_windup: str = "clamping", dtype: str = "float64", trajectories: bool = False,
+                     perturbation: Perturbation | None = None,
+                     perturbation_static: PerturbationStatic | None = None) -> RolloutResult:
+    """Step responses under ``kind`` (``"pi"`` or ``"pfc-o"``), one per distance.
+
+    ``perturbation`` (each leaf ``(B,)``) with ``perturbation_static`` perturbs the plant as in
+    :func:`ngmpc_jax.closed_loop.rollout` (same plant path); the controllers' internal
+    models stay the nominal ``plant``.
+    """
     if kind not in BASELINES:
         raise ValueError(f"kind must be one of {BASELINES}, got {kind!r}")
     f64 = jnp.float64
     params = jax.tree.map(lambda x: jnp.asarray(x, f64), params)
     plant = Plant(*(jnp.asarray(x, f64) for x in plant))
-    return _rollout_jit(params, jnp.atleast_1d(jnp.asarray(distances_mm, f64)), plant, kind=kind,
+    dist = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
+    if perturbation is None:
+        nom = nominal_perturbation()
+        perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (dist.shape[0],) + x.shape), nom)
+        perturbation_static = PerturbationStatic()
+    elif perturbation_static is None:
+        raise ValueError("perturbation_static is required with perturbation")
+    return _rollout_jit(params, dist, perturbation, plant, kind=kind,
                         coincidence=tuple(int(h) for h in coincidence), anti_windup=anti_windup, u_min=float(u_min),
                         u_max=float(u_max), steps=int(steps), Ts=float(Ts), band=float(band),
-                        dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories))
+                        dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories), pstatic=perturbation_static)

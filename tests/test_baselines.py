@@ -3,6 +3,7 @@ coincidence-point algebra against its closed form on a first-order model."""
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -115,3 +116,40 @@ def test_simulate_baselines_cli_and_config_errors(tmp_path):
         load_config(PAPER, ["pi.kp=-1"])
     with pytest.raises(ConfigError, match="pfc_o.observer_poles must have one pole per plant state"):
         load_config(PAPER, ["pfc_o.observer_poles=[0.5]"])
+
+
+@pytest.mark.parametrize("kind", ["pi", "pfc-o"])
+def test_baselines_on_a_perturbed_plant(paper_cfg, kind):
+    """With gain, dead-zone, delay and friction, the rod positions the baseline rollout records
+    equal the independent NumPy perturbed plant driven by the same commands, and the controller's
+    commands equal its NumPy law fed those positions (no measurement noise)."""
+    from ngmpc_jax import perturbations as P
+
+    from . import reference as ref
+
+    plant = ng.plant_from_config(paper_cfg.plant)
+    kw = dict(gain=0.8, gain_extend=1.0, gain_retract=0.9, deadzone_extend=15.0, deadzone_retract=10.0, delay=2,
+              stiction=8.0, coulomb=4.0)
+    nom = P.nominal_perturbation()
+    pert = nom._replace(**{k: jnp.asarray(float(v)) for k, v in kw.items() if k != "delay"},
+                        delay=jnp.asarray(2, jnp.int32))
+    pert = jax.tree.map(lambda x: x[None], pert)
+    ps = P.PerturbationStatic(max_delay=2, deadzone=True, gain=True, friction=True, stroke_mm=200.0)
+    params = PIParams(3.0, 2.0, 0.5) if kind == "pi" else PFCParams(0.4, jnp.asarray([0.4, 0.5, 0.6]))
+    res = baseline_rollout(kind, params, [120.0], plant, steps=700, Ts=0.01, coincidence=(10,), trajectories=True,
+                           perturbation=pert, perturbation_static=ps)
+    us, ys = np.asarray(res.us[0]), np.asarray(res.ys[0])
+    Ap, Bp, Cp = (np.asarray(x) for x in plant)
+    want = ref.perturbed_plant_numpy(Ap, Bp, Cp, us, **kw)
+    np.testing.assert_allclose(ys, want, atol=1e-8 * (1 + np.abs(want).max()))
+    assert np.ptp(ys) > 50.0
+    if kind == "pi":
+        e = 120.0 - ys
+        I, u_law = 0.0, []
+        for ek in e:
+            v = 3.0 * ek + I
+            u = min(max(v, -255.0), 255.0)
+            if not ((v > 255.0 and ek > 0) or (v < -255.0 and ek < 0)):
+                I += 2.0 * 0.01 * ek
+            u_law.append(u)
+        np.testing.assert_allclose(us, u_law, atol=1e-9)
