@@ -130,7 +130,7 @@ def _pfc_step(d: PFCDesign, plant_split: Plant, u_min: float, u_max: float, xm: 
     return xm, u
 
 
-def _single(params, r, pert: Perturbation, plant: Plant, *, kind: str, coincidence: tuple, anti_windup: str,
+def _single(params, r, pert: Perturbation, plant: Plant, design_plant: Plant, *, kind: str, coincidence: tuple, anti_windup: str,
             u_min: float, u_max: float, steps: int, Ts: float, band: float, dtype, trajectories: bool,
             pstatic: PerturbationStatic):
     f64 = jnp.dtype(jnp.float64)
@@ -144,9 +144,9 @@ def _single(params, r, pert: Perturbation, plant: Plant, *, kind: str, coinciden
         p = jax.tree.map(lambda x: jnp.asarray(x, dtype), params)
         c0 = jnp.zeros((), dtype)
     else:
-        d = jax.tree.map(lambda x: jnp.asarray(x, dtype), pfc_design(plant, params, coincidence, Ts))
+        d = jax.tree.map(lambda x: jnp.asarray(x, dtype), pfc_design(design_plant, params, coincidence, Ts))
         c0 = tuple(jnp.zeros((), dtype) for _ in range(n))
-        pm = Plant(*(split(jnp.asarray(x, dtype)) for x in plant))
+        pm = Plant(*(split(jnp.asarray(x, dtype)) for x in design_plant))
 
     def body(carry, k):
         xp, c, u_prev, mc = carry
@@ -171,15 +171,16 @@ def _single(params, r, pert: Perturbation, plant: Plant, *, kind: str, coinciden
 
 @functools.partial(jax.jit, static_argnames=("kind", "coincidence", "anti_windup", "u_min", "u_max", "steps", "Ts",
                                              "band", "dtype", "trajectories", "pstatic"))
-def _rollout_jit(params, distances_mm, perturbation, plant, *, kind, coincidence, anti_windup, u_min, u_max, steps, Ts,
-                 band, dtype, trajectories, pstatic):
-    fn = functools.partial(_single, plant=plant, kind=kind, coincidence=coincidence, anti_windup=anti_windup,
-                           u_min=u_min, u_max=u_max, steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories, pstatic=pstatic)
-    return jax.vmap(fn, in_axes=(None, 0, 0))(params, distances_mm, perturbation)
+def _rollout_jit(params, distances_mm, perturbation, plant, design_plant, *, kind, coincidence, anti_windup, u_min,
+                 u_max, steps, Ts, band, dtype, trajectories, pstatic):
+    fn = functools.partial(_single, design_plant=design_plant, kind=kind, coincidence=coincidence,
+                           anti_windup=anti_windup, u_min=u_min, u_max=u_max, steps=steps, Ts=Ts, band=band,
+                           dtype=jnp.dtype(dtype), trajectories=trajectories, pstatic=pstatic)
+    plant_axis = 0 if plant.Ap.ndim == 3 else None
+    return jax.vmap(fn, in_axes=(None, 0, 0, plant_axis))(params, distances_mm, perturbation, plant)
 
 
-def baseline_rollout(kind: str, params, distances_mm, plant: Plant, *, steps: int, Ts: float, band: float = 0.02,
+def baseline_rollout(kind: str, params, distances_mm, plant: Plant, design_plant: Plant | None = None, *, steps: int, Ts: float, band: float = 0.02,
                      u_min: float = -255.0, u_max: float = 255.0, coincidence: tuple = (10,),
                      anti_windup: str = "clamping", dtype: str = "float64", trajectories: bool = False,
                      perturbation: Perturbation | None = None,
@@ -187,14 +188,20 @@ def baseline_rollout(kind: str, params, distances_mm, plant: Plant, *, steps: in
     """Step responses under ``kind`` (``"pi"`` or ``"pfc-o"``), one per distance.
 
     ``perturbation`` (each leaf ``(B,)``) with ``perturbation_static`` perturbs the plant as in
-    :func:`ngmpc_jax.closed_loop.rollout` (same plant path); the controllers' internal
-    models stay the nominal ``plant``.
+    :func:`ngmpc_jax.closed_loop.rollout` (same plant path). ``plant`` may carry a leading batch
+    axis (one per scenario, e.g. displaced poles); then ``design_plant``, the nominal model PFC-O
+    uses as its internal model, is required (it defaults to ``plant`` otherwise).
     """
     if kind not in BASELINES:
         raise ValueError(f"kind must be one of {BASELINES}, got {kind!r}")
     f64 = jnp.float64
     params = jax.tree.map(lambda x: jnp.asarray(x, f64), params)
     plant = Plant(*(jnp.asarray(x, f64) for x in plant))
+    if design_plant is None:
+        if plant.Ap.ndim == 3:
+            raise ValueError("design_plant (the nominal model) is required when plant is batched")
+        design_plant = plant
+    design_plant = Plant(*(jnp.asarray(x, f64) for x in design_plant))
     dist = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     if perturbation is None:
         nom = nominal_perturbation()
@@ -202,7 +209,7 @@ def baseline_rollout(kind: str, params, distances_mm, plant: Plant, *, steps: in
         perturbation_static = PerturbationStatic()
     elif perturbation_static is None:
         raise ValueError("perturbation_static is required with perturbation")
-    return _rollout_jit(params, dist, perturbation, plant, kind=kind,
+    return _rollout_jit(params, dist, perturbation, plant, design_plant, kind=kind,
                         coincidence=tuple(int(h) for h in coincidence), anti_windup=anti_windup, u_min=float(u_min),
                         u_max=float(u_max), steps=int(steps), Ts=float(Ts), band=float(band),
                         dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories), pstatic=perturbation_static)

@@ -53,7 +53,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.add_argument("--gains", metavar="FILE",
                    help="take k, e_max, R, alpha and the observer poles from this config (e.g. a tuned.toml)")
-    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc"])
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc", "pi", "pfc-o"])
     p.add_argument("--n", type=int, default=1000, help="number of perturbed scenarios (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", metavar="DIR", required=True)
@@ -194,7 +194,8 @@ def _cmd_montecarlo(args, cfg) -> None:
     from .metrics import METRIC_NAMES
     from .plotting import plot_envelope, plot_failures, plot_histograms
 
-    res = run_montecarlo(cfg, params, args.n, args.seed, progress=not args.no_progress)
+    res = run_montecarlo(cfg, params, args.n, args.seed, progress=not args.no_progress,
+                         controller=args.controller if args.controller in ("pi", "pfc-o") else "ng-cmpc")
     summary = summarise(res, controller=args.controller, config=cfg.source, package_version=__version__)
     with atomic_dir(args.out) as tmp:
         write_json(tmp / "summary.json", summary)

@@ -171,12 +171,18 @@ def montecarlo_params(cfg: Config, controller: str, gains_path: str | None):
     """Controller parameters for a Monte Carlo run: the config's, or those of ``gains_path``.
 
     ``gains_path`` is a config file (a tuned.toml, say); its ``nonlinear_gain``,
-    ``mpc.R``, ``mpc.alpha`` and ``observer.poles`` are used with this config's plant,
-    horizons and perturbations.
+    ``mpc.R``, ``mpc.alpha`` and ``observer.poles`` (or, for ``pi`` and ``pfc-o``, its ``[pi]``
+    or ``[pfc_o]``) are used with this config's plant, horizons and perturbations.
     """
     from .config import load_config
 
     src = cfg
+    if controller in ("pi", "pfc-o"):
+        from .baselines import pfc_params_from_config, pi_params_from_config
+
+        if gains_path is not None:
+            src = load_config(gains_path)
+        return pi_params_from_config(src) if controller == "pi" else pfc_params_from_config(src)
     if gains_path is not None:
         src = load_config(gains_path)
         if src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np or len(src.observer.poles) != len(cfg.observer.poles):

@@ -153,3 +153,26 @@ def test_baselines_on_a_perturbed_plant(paper_cfg, kind):
                 I += 2.0 * 0.01 * ek
             u_law.append(u)
         np.testing.assert_allclose(us, u_law, atol=1e-9)
+
+
+def test_montecarlo_with_a_baseline_matches_its_rollout():
+    """Monte Carlo of PI over perturbed plants (poles moved too): each scenario's metrics equal a
+    baseline rollout of that scenario alone, and the NG-CMPC-only Jury check is not applied."""
+    from ngmpc_jax.baselines import pi_params_from_config
+    from ngmpc_jax.scenarios import draw_scenarios, perturbation_arrays, perturbation_static
+    from tuning.montecarlo import run_montecarlo
+
+    cfg = load_config(PAPER, ["experiment.duration_s=3.0", "montecarlo.envelope_scenarios=2",
+                              "montecarlo.dtype='float64'"])
+    p = pi_params_from_config(cfg)
+    res = run_montecarlo(cfg, p, 6, 5, progress=False, controller="pi")
+    assert not res.reasons["unstable"].any()
+    scen = draw_scenarios(cfg, 6, 5)
+    ps = perturbation_static(cfg, scen)
+    pert = jax.tree.map(lambda x: x[2:3], perturbation_arrays(scen, 0))
+    plant = ng.Plant(jnp.asarray(scen.Ap[2:3]), jnp.asarray(scen.Bp[2:3]), jnp.asarray(scen.Cp[2:3]))
+    one = baseline_rollout("pi", p, [100.0], plant, ng.plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts,
+                           perturbation=pert, perturbation_static=ps)
+    j = list(cfg.experiment.distances_mm).index(100.0)
+    assert res.metrics["overshoot_pct"][2, j] == pytest.approx(float(one.metrics.overshoot_pct[0]), rel=1e-12, abs=1e-12)
+    assert res.metrics["max_abs_u_pwm"][2, j] == pytest.approx(float(one.metrics.max_abs_u_pwm[0]), rel=1e-12)

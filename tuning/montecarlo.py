@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ngmpc_jax.baselines import BASELINES, baseline_rollout
 from ngmpc_jax.config import Config
-from ngmpc_jax.design import Params, make_design, static_from_config
+from ngmpc_jax.design import make_design, static_from_config
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.metrics import METRIC_NAMES
 from ngmpc_jax.model import Plant, plant_from_config
@@ -55,17 +56,31 @@ def _chunk_plant(cfg: Config, scen: ScenarioSet, n_dist: int) -> Plant:
     return Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))
 
 
-def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False):
+def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False, controller="ng-cmpc"):
     n_dist = dist.size
     pert = jax.tree.map(lambda x: jnp.repeat(x, n_dist, axis=0), perturbation_arrays(scen, offset))
+    if controller in BASELINES:
+        return baseline_rollout(controller, params, jnp.asarray(np.tile(dist, scen.n)), _chunk_plant(cfg, scen, n_dist),
+                                plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts,
+                                band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min, u_max=cfg.mpc.u_max,
+                                coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
+                                dtype=cfg.montecarlo.dtype, trajectories=trajectories, perturbation=pert,
+                                perturbation_static=pstatic)
     return rollout(params, jnp.asarray(np.tile(dist, scen.n)), _chunk_plant(cfg, scen, n_dist),
                    plant_from_config(cfg.plant), static=static_from_config(cfg), steps=cfg.steps,
                    Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, dtype=cfg.montecarlo.dtype,
                    trajectories=trajectories, perturbation=pert, perturbation_static=pstatic, smooth=False)
 
 
-def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: bool = True) -> MonteCarloResult:
-    """Run ``n`` perturbed scenarios at every configured distance."""
+def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = True,
+                   controller: str = "ng-cmpc") -> MonteCarloResult:
+    """Run ``n`` perturbed scenarios at every configured distance.
+
+    ``controller`` ``"pi"`` or ``"pfc-o"`` runs a baseline of :mod:`ngmpc_jax.baselines` (``params``
+    its PIParams or PFCParams); the linear ``unstable`` check (a Jury test of the NG-CMPC
+    loop) does not apply to them and is reported false: an unstable baseline shows up as
+    ``not_settled`` or ``non_finite``.
+    """
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
@@ -78,13 +93,16 @@ def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: 
     with tqdm(total=n, desc="montecarlo", unit="scenario", disable=not progress, leave=False) as bar:
         for start in range(0, n, chunk):
             stop = min(n, start + chunk)
-            res = _run_chunk(cfg, params, scen.slice(start, stop), start, dist, pstatic)
+            res = _run_chunk(cfg, params, scen.slice(start, stop), start, dist, pstatic, controller=controller)
             for name in METRIC_NAMES:
                 metrics[name][start:stop] = np.asarray(getattr(res.metrics, name), np.float64).reshape(-1, n_dist)
             bar.update(stop - start)
 
-    design = make_design(plant_from_config(cfg.plant), params, static_from_config(cfg))
-    stable = perturbed_loop_stable(design, *linear_plants(cfg, scen))
+    if controller in BASELINES:
+        stable = np.ones(n, bool)
+    else:
+        design = make_design(plant_from_config(cfg.plant), params, static_from_config(cfg))
+        stable = perturbed_loop_stable(design, *linear_plants(cfg, scen))
     finite = np.all([np.isfinite(metrics[m]) for m in ("overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm")],
                     axis=0).all(axis=1)
     reasons = {
@@ -98,7 +116,7 @@ def run_montecarlo(cfg: Config, params: Params, n: int, seed: int, *, progress: 
     envelope = {}
     n_env = min(n, cfg.montecarlo.envelope_scenarios)
     if n_env:
-        res = _run_chunk(cfg, params, scen.slice(0, n_env), 0, dist, pstatic, trajectories=True)
+        res = _run_chunk(cfg, params, scen.slice(0, n_env), 0, dist, pstatic, trajectories=True, controller=controller)
         ys = np.asarray(res.ys, np.float64).reshape(n_env, n_dist, -1)
         t = np.arange(ys.shape[-1]) * cfg.plant.Ts
         for j, r in enumerate(dist):
