@@ -81,6 +81,11 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="run N perturbed scenarios first and record the failure rate (default: none)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo)")
 
+    p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", required=True,
+                   help="write table2.csv, figure6_knl.png, figure8_step_<mm>.png and report.md")
+
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
     return parser
@@ -120,6 +125,57 @@ def _cmd_export(args, cfg) -> None:
           f"{len(doc['test_vectors']['u_pwm'])} test samples, {doc['test_vectors']['constrained_samples']} at a limit) "
           f"to {args.out}/: gains.json (sha256 {doc['sha256'][:12]}...), ngmpc_controller.h, ngmpc_controller.c, "
           "ngmpc_gains.m")
+
+
+def _cmd_reproduce(args, cfg) -> None:
+    from .io import atomic_dir
+    from .paper import TABLE2_COLUMNS, claims, reproduce
+    from .plotting import plot_controllers, plot_knl
+
+    rows, runs = reproduce(cfg)
+    found = claims(rows)
+    name = Path(cfg.source).name
+    with atomic_dir(args.out) as tmp:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(TABLE2_COLUMNS)
+        for r in rows:
+            w.writerow(["" if r[c] is None else (repr(r[c]) if isinstance(r[c], float) else r[c]) for c in TABLE2_COLUMNS])
+        (tmp / "table2.csv").write_text(buf.getvalue())
+        plot_knl(tmp / "figure6_knl.png", cfg.nonlinear_gain.k, cfg.nonlinear_gain.e_max,
+                 f"k_nl(e), k = {cfg.nonlinear_gain.k:g}, e_max = {cfg.nonlinear_gain.e_max:g} mm (Figure 6)")
+        for d in cfg.experiment.distances_mm:
+            plot_controllers(tmp / f"figure8_step_{d:g}.png", cfg.plant.Ts, runs, d,
+                             f"step to {d:g} mm on the identified model ({name}; Figure 8)")
+        (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found))
+    held = sum(c["holds"] for c in found)
+    print(f"Table 2 on the identified model of {cfg.source}: {len(rows)} rows beside the paper's measurements; "
+          f"{held} of {len(found)} claims of the paper hold at every distance here (report.md says which, with the "
+          f"numbers). Wrote {args.out}/")
+
+
+def _reproduce_report(cfg, rows, found) -> str:
+    f = lambda v, s=".3f": "" if v is None else format(v, s)  # noqa: E731
+    L = [f"# The paper's comparison in simulation: {cfg.source}", "",
+         "Plant: `nominal`, the identified linear model of eq. (1) (no perturbations). CMPC and NG-CMPC use the "
+         "config's Table 1 parameters and give exactly what `ngmpc simulate` gives. The paper gives no parameters for "
+         f"PI or PFC-O: they use the config's `[pi]` (kp {cfg.pi.kp:g}, ki {cfg.pi.ki:g}, {cfg.pi.anti_windup}) and "
+         f"`[pfc_o]` (CLRT {cfg.pfc_o.clrt_s:g} s, coincidence {list(cfg.pfc_o.coincidence)}) defaults, not tuned yet. "
+         "The calibrated plant (rows with `plant = calibrated`) is not built yet.", "",
+         "| distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {r['distance_mm']:g} | {r['controller']} | {f(r['t_r_s'])} | {f(r['paper_t_r_s'])} | "
+                 f"{f(r['t_s_s'])} | {f(r['paper_t_s_s'])} | {f(r['overshoot_pct'])} | {f(r['paper_overshoot_pct'])} | "
+                 f"{f(r['e_ss_mm'], '.2e')} | {f(r['paper_e_ss_mm'])} |")
+    L += ["", "## The paper's claims on the identified model", "", "| claim | holds | numbers (simulated) |", "|---|---|---|"]
+    for c in found:
+        verdict = "yes" if c["holds"] else f"**no** ({c['holds_at']} of {c['of']} distances)"
+        L.append(f"| {c['claim']} | {verdict} | {c['numbers']} |")
+    L += ["", "A claim that does not hold here may still hold on the rig: the identified model is linear and has none "
+          "of the dead-zone, friction and delay that, on the rig, slow CMPC and give PFC-O its steady-state error "
+          "(see `ngmpc montecarlo --controller pfc-o`).", ""]
+    return "\n".join(L)
 
 
 def _verify(path: str) -> int:
@@ -290,7 +346,7 @@ def _cmd_simulate(args, cfg) -> None:
 
 
 _COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
-             "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export}
+             "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export, "reproduce-paper": _cmd_reproduce}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -165,3 +165,46 @@ def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, s
     fig.colorbar(sc, ax=axes, label=labels[2])
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+
+
+def plot_knl(path, k: float, e_max: float, title: str) -> None:
+    """``k_nl(e) = cosh(k sat(e, e_max))`` against the error, as the paper's Figure 6."""
+    e = np.linspace(-3 * e_max, 3 * e_max, 601)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(e, np.cosh(k * np.clip(e, -e_max, e_max)))
+    ax.axvline(-e_max, color="k", lw=0.6, ls="--")
+    ax.axvline(e_max, color="k", lw=0.6, ls="--", label=f"+- e_max = {e_max:g} mm")
+    ax.set_xlabel("error e [mm]")
+    ax.set_ylabel("k_nl(e)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_controllers(path, Ts: float, runs: dict, distance: float, title: str) -> None:
+    """Step responses of several controllers at one distance, as the paper's Figure 8."""
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
+    t_end = 1.0
+    for name, results in runs.items():
+        row = next(r for r in results if r["distance_mm"] == distance)
+        y = np.asarray(row["y_mm"])
+        t = np.arange(y.size) * Ts
+        ax_y.plot(t, y, label=name)
+        ax_u.plot(t, row["u_pwm"], lw=0.8)
+        if row["settling_time_s"] is not None:
+            t_end = max(t_end, row["settling_time_s"])
+    ax_y.axhline(distance, color="k", lw=0.6, ls="--")
+    ax_y.set_xlim(0, min(t.max(), 1.5 * t_end + 0.5))
+    ax_y.set_ylabel("position y [mm]")
+    ax_y.set_title(title)
+    ax_y.legend(loc="lower right")
+    ax_y.grid(alpha=0.3)
+    ax_u.set_ylabel("u [PWM]")
+    ax_u.set_xlabel("time [s]")
+    ax_u.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -176,3 +176,44 @@ def test_montecarlo_with_a_baseline_matches_its_rollout():
     j = list(cfg.experiment.distances_mm).index(100.0)
     assert res.metrics["overshoot_pct"][2, j] == pytest.approx(float(one.metrics.overshoot_pct[0]), rel=1e-12, abs=1e-12)
     assert res.metrics["max_abs_u_pwm"][2, j] == pytest.approx(float(one.metrics.max_abs_u_pwm[0]), rel=1e-12)
+
+
+def test_reproduce_paper(tmp_path):
+    """table2.csv: 12 nominal rows, the CMPC and NG-CMPC rows equal to `ngmpc simulate`, the paper's values beside
+    them; the claim checker against hand-made rows where the answers are known."""
+    import csv
+    import json
+    import subprocess
+    import sys
+
+    from ngmpc_jax.paper import claims, paper_table2
+
+    from .conftest import ROOT
+
+    out = tmp_path / "repro"
+    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "reproduce-paper", str(PAPER), "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader((out / "table2.csv").open()))
+    assert len(rows) == 12 and {r["plant"] for r in rows} == {"nominal"}
+    for ctrl, name in (("cmpc", "CMPC"), ("ng-cmpc", "NG-CMPC")):
+        q = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
+                           capture_output=True, text=True, cwd=ROOT)
+        for r in json.loads(q.stdout)["results"]:
+            row = next(x for x in rows if x["controller"] == name and float(x["distance_mm"]) == r["distance_mm"])
+            assert float(row["t_s_s"]) == r["settling_time_s"] and float(row["overshoot_pct"]) == r["overshoot_pct"]
+    row = next(x for x in rows if x["controller"] == "PFC-O" and float(x["distance_mm"]) == 50.0)
+    assert float(row["paper_e_ss_mm"]) == 5.14 and paper_table2()[(150.0, "PI")]["overshoot_pct"] is None
+    for f in ("figure6_knl.png", "figure8_step_50.png", "figure8_step_100.png", "figure8_step_150.png", "report.md"):
+        assert (out / f).stat().st_size > 0
+    # hand-made rows: NG-CMPC faster than CMPC at 50 mm only; PI overshoots 30 % and settles last everywhere
+    mk = lambda d, c, tr, ts, os, ess: dict(distance_mm=d, controller=c, t_r_s=tr, t_s_s=ts, overshoot_pct=os, e_ss_mm=ess)  # noqa: E731
+    fake = []
+    for d, ng_tr in ((50.0, 0.3), (100.0, 0.9)):
+        fake += [mk(d, "CMPC", 0.5, 1.0, 1.0, 0.0), mk(d, "NG-CMPC", ng_tr, 0.8, 0.0, 0.0),
+                 mk(d, "PFC-O", 0.6, None, 0.0, 3.0), mk(d, "PI", 0.5, 3.0, 30.0, 0.1)]
+    got = {c["claim"]: (c["holds"], c["holds_at"]) for c in claims(fake)}
+    assert got["NG-CMPC is faster than CMPC (smaller rise and settling times)"] == (False, 1)
+    assert got["NG-CMPC is faster than PFC-O"] == (False, 1)   # PFC-O never settles: NG-CMPC is faster at 50 mm only
+    assert got["PFC-O leaves a large steady-state error (above 1 mm)"] == (True, 2)
+    assert got["PI overshoots by more than 20 % and settles slowest"] == (False, 0)  # PFC-O never settles: slower

@@ -1,0 +1,104 @@
+"""The paper's comparison (Table 2, Figures 6 and 8) in simulation, and its claims checked.
+
+:func:`reproduce` runs CMPC, NG-CMPC, PFC-O and PI on a plant at every distance of
+``experiment.distances_mm`` (through :func:`ngmpc_jax.experiment.simulate`, so the numbers
+are those of ``ngmpc simulate``) and puts the paper's experimental values beside them
+(``data/paper_table2.csv``, copied from the brief's reference folder). :func:`claims`
+evaluates every claim of the abstract and section 5 on those numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from importlib import resources
+
+from .config import Config
+from .experiment import simulate
+
+__all__ = ["paper_table2", "reproduce", "claims", "CONTROLLERS", "TABLE2_COLUMNS"]
+
+CONTROLLERS = {"CMPC": "cmpc", "NG-CMPC": "ng-cmpc", "PFC-O": "pfc-o", "PI": "pi"}
+TABLE2_COLUMNS = ("distance_mm", "controller", "plant", "t_r_s", "t_s_s", "overshoot_pct", "e_ss_mm",
+                  "paper_t_r_s", "paper_t_s_s", "paper_overshoot_pct", "paper_e_ss_mm")
+
+
+def paper_table2() -> dict:
+    """``{(distance_mm, controller): {t_r_s, t_s_s, overshoot_pct, e_ss_mm}}`` (None where the paper has none)."""
+    text = resources.files("ngmpc_jax").joinpath("data/paper_table2.csv").read_text()
+    rows = csv.DictReader(line for line in text.splitlines() if not line.startswith("#"))
+    out = {}
+    for r in rows:
+        num = lambda v: float(v) if v.strip() else None  # noqa: E731
+        out[(float(r["distance_mm"]), r["controller"])] = {k: num(r[k]) for k in ("t_r_s", "t_s_s", "overshoot_pct",
+                                                                                 "e_ss_mm")}
+    return out
+
+
+def reproduce(cfg: Config, plant_name: str = "nominal") -> tuple[list[dict], dict]:
+    """Table 2 rows for ``cfg``'s plant, and the trajectories ``{controller: simulate results}``."""
+    paper = paper_table2()
+    rows, runs = [], {}
+    for name, ctrl in CONTROLLERS.items():
+        out = simulate(cfg, controller=ctrl, trajectories=True)
+        runs[name] = out["results"]
+        for r in out["results"]:
+            ref = paper.get((r["distance_mm"], name), {})
+            rows.append({"distance_mm": r["distance_mm"], "controller": name, "plant": plant_name,
+                         "t_r_s": r["rise_time_s"], "t_s_s": r["settling_time_s"], "overshoot_pct": r["overshoot_pct"],
+                         "e_ss_mm": r["steady_state_error_mm"], "paper_t_r_s": ref.get("t_r_s"),
+                         "paper_t_s_s": ref.get("t_s_s"), "paper_overshoot_pct": ref.get("overshoot_pct"),
+                         "paper_e_ss_mm": ref.get("e_ss_mm")})
+    rows.sort(key=lambda r: (r["distance_mm"], list(CONTROLLERS).index(r["controller"])))
+    return rows, runs
+
+
+def _get(rows, d, c, key):
+    for r in rows:
+        if r["distance_mm"] == d and r["controller"] == c:
+            return r[key]
+    return None
+
+
+def _lt(a, b) -> bool:
+    a = math.inf if a is None else a
+    b = math.inf if b is None else b
+    return a < b
+
+
+def claims(rows: list[dict], *, os_tol_pct: float = 0.05, ess_large_mm: float = 1.0) -> list[dict]:
+    """Each claim of the paper: the text, whether it holds in ``rows`` (per distance), with numbers.
+
+    "No overshoot" means below ``os_tol_pct`` %; a "large" steady-state error is above ``ess_large_mm``.
+    """
+    ds = sorted({r["distance_mm"] for r in rows})
+    g = lambda d, c, k: _get(rows, d, c, k)  # noqa: E731
+    f = lambda v, u="": "never" if v is None else f"{v:.3f}{u}"  # noqa: E731
+    out = []
+
+    def add(text, checks):
+        holds = [ok for ok, _ in checks]
+        out.append({"claim": text, "holds": all(holds), "holds_at": sum(holds), "of": len(holds),
+                    "numbers": "; ".join(n for _, n in checks)})
+
+    add("NG-CMPC is faster than CMPC (smaller rise and settling times)",
+        [(_lt(g(d, "NG-CMPC", "t_r_s"), g(d, "CMPC", "t_r_s")) and _lt(g(d, "NG-CMPC", "t_s_s"), g(d, "CMPC", "t_s_s")),
+          f"{d:g} mm: t_r {f(g(d, 'NG-CMPC', 't_r_s'))} vs {f(g(d, 'CMPC', 't_r_s'))} s, t_s "
+          f"{f(g(d, 'NG-CMPC', 't_s_s'))} vs {f(g(d, 'CMPC', 't_s_s'))} s") for d in ds])
+    add("NG-CMPC is faster than PFC-O",
+        [(_lt(g(d, "NG-CMPC", "t_r_s"), g(d, "PFC-O", "t_r_s")) and _lt(g(d, "NG-CMPC", "t_s_s"), g(d, "PFC-O", "t_s_s")),
+          f"{d:g} mm: t_r {f(g(d, 'NG-CMPC', 't_r_s'))} vs {f(g(d, 'PFC-O', 't_r_s'))} s, t_s "
+          f"{f(g(d, 'NG-CMPC', 't_s_s'))} vs {f(g(d, 'PFC-O', 't_s_s'))} s") for d in ds])
+    add(f"NG-CMPC does not overshoot (below {os_tol_pct:g} %) where CMPC and PI overshoot",
+        [(g(d, "NG-CMPC", "overshoot_pct") < os_tol_pct,
+          f"{d:g} mm: NG-CMPC {f(g(d, 'NG-CMPC', 'overshoot_pct'), ' %')}, CMPC {f(g(d, 'CMPC', 'overshoot_pct'), ' %')}, "
+          f"PI {f(g(d, 'PI', 'overshoot_pct'), ' %')}") for d in ds])
+    add("PFC-O does not overshoot either", [(g(d, "PFC-O", "overshoot_pct") < os_tol_pct,
+                                             f"{d:g} mm: {f(g(d, 'PFC-O', 'overshoot_pct'), ' %')}") for d in ds])
+    add(f"PFC-O leaves a large steady-state error (above {ess_large_mm:g} mm)",
+        [(g(d, "PFC-O", "e_ss_mm") > ess_large_mm, f"{d:g} mm: {f(g(d, 'PFC-O', 'e_ss_mm'), ' mm')}") for d in ds])
+    add("PI overshoots by more than 20 % and settles slowest",
+        [(g(d, "PI", "overshoot_pct") > 20.0 and all(_lt(g(d, c, "t_s_s"), g(d, "PI", "t_s_s"))
+                                                  for c in ("CMPC", "NG-CMPC", "PFC-O")),
+          f"{d:g} mm: overshoot {f(g(d, 'PI', 'overshoot_pct'), ' %')}, t_s {f(g(d, 'PI', 't_s_s'))} s") for d in ds])
+    return out
