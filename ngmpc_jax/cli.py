@@ -128,12 +128,20 @@ def _cmd_export(args, cfg) -> None:
 
 
 def _cmd_reproduce(args, cfg) -> None:
+    import tomli_w
+    from tuning.calibrate import calibrate, perturbation_of
+
     from .io import atomic_dir
-    from .paper import TABLE2_COLUMNS, claims, reproduce
+    from .paper import TABLE2_COLUMNS, calibrated_config, claims, perturbed_rows, reproduce
     from .plotting import plot_controllers, plot_knl
 
     rows, runs = reproduce(cfg)
     found = claims(rows)
+    cal = calibrate(cfg)
+    pert, ps = perturbation_of(cal.values, 1)
+    cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
+    cal_found = claims(cal_rows)
+    rows = rows + cal_rows
     name = Path(cfg.source).name
     with atomic_dir(args.out) as tmp:
         buf = io.StringIO()
@@ -147,21 +155,27 @@ def _cmd_reproduce(args, cfg) -> None:
         for d in cfg.experiment.distances_mm:
             plot_controllers(tmp / f"figure8_step_{d:g}.png", cfg.plant.Ts, runs, d,
                              f"step to {d:g} mm on the identified model ({name}; Figure 8)")
-        (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found))
+        (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found, cal, cal_found))
+        head = (f"# Calibrated plant: {cfg.source} with fixed perturbations fitted by `ngmpc reproduce-paper` so that\n"
+                f"# simulated CMPC matches the paper's CMPC rise and settling times; worst relative error "
+                f"{100 * cal.error:.1f} % (target 10 %).\n\n")
+        (tmp / "paper_calibrated.toml").write_text(head + tomli_w.dumps(calibrated_config(cfg, cal.values)))
     held = sum(c["holds"] for c in found)
-    print(f"Table 2 on the identified model of {cfg.source}: {len(rows)} rows beside the paper's measurements; "
-          f"{held} of {len(found)} claims of the paper hold at every distance here (report.md says which, with the "
-          f"numbers). Wrote {args.out}/")
+    print(f"Table 2 on {cfg.source}: {len(rows)} rows (identified model and calibrated plant) beside the paper's "
+          f"measurements; {held} of {len(found)} claims hold at every distance on the identified model, "
+          f"{sum(c['holds'] for c in cal_found)} on the calibrated plant, whose CMPC matches the paper's t_r and t_s to "
+          f"{100 * cal.error:.0f} % (target 10 %; report.md says what limits it). Wrote {args.out}/")
 
 
-def _reproduce_report(cfg, rows, found) -> str:
+def _reproduce_report(cfg, rows, found, cal, cal_found) -> str:
     f = lambda v, s=".3f": "" if v is None else format(v, s)  # noqa: E731
     L = [f"# The paper's comparison in simulation: {cfg.source}", "",
          "Plant: `nominal`, the identified linear model of eq. (1) (no perturbations). CMPC and NG-CMPC use the "
          "config's Table 1 parameters and give exactly what `ngmpc simulate` gives. The paper gives no parameters for "
          f"PI or PFC-O: they use the config's `[pi]` (kp {cfg.pi.kp:g}, ki {cfg.pi.ki:g}, {cfg.pi.anti_windup}) and "
          f"`[pfc_o]` (CLRT {cfg.pfc_o.clrt_s:g} s, coincidence {list(cfg.pfc_o.coincidence)}) defaults, not tuned yet. "
-         "The calibrated plant (rows with `plant = calibrated`) is not built yet.", "",
+         "Rows with `plant = calibrated` use the identified model with fixed perturbations fitted so that CMPC matches "
+         "the paper's CMPC column (below; written as `paper_calibrated.toml`).", "",
          "| distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -172,6 +186,23 @@ def _reproduce_report(cfg, rows, found) -> str:
     for c in found:
         verdict = "yes" if c["holds"] else f"**no** ({c['holds_at']} of {c['of']} distances)"
         L.append(f"| {c['claim']} | {verdict} | {c['numbers']} |")
+    L += ["", "## The claims on the calibrated plant", "", "| claim | holds | numbers (simulated) |", "|---|---|---|"]
+    for c in cal_found:
+        verdict = "yes" if c["holds"] else f"**no** ({c['holds_at']} of {c['of']} distances)"
+        L.append(f"| {c['claim']} | {verdict} | {c['numbers']} |")
+    L += ["", "## Calibration", "",
+          f"{cal.evaluated} plants searched (random, then refined around the best) over "
+          + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items())
+          + f" (the fit). Worst relative error of CMPC's t_r and t_s against the paper: **{100 * cal.error:.1f} %** "
+          "(target 10 %).", "", "| distance [mm] | t_r sim | t_r paper | t_s sim | t_s paper |", "|---|---|---|---|---|"]
+    for d, a, b, c, e in zip(cal.distances, cal.t_r, cal.paper_t_r, cal.t_s, cal.paper_t_s):
+        L.append(f"| {d:g} | {a:.3f} | {b:.3f} | {c:.3f} | {e:.3f} |")
+    if cal.error > 0.10:
+        L += ["", "What limits it: on the rig t_r grows slowly with the distance (0.775 s at 50 mm, 1.103 s at 150 mm) "
+              "while t_s at 50 mm is long (1.53 s). In the linear model with dead-zone, delay, gain and friction, the "
+              "rise is at the valve's saturated speed, so t_r grows with the distance; the fit that lengthens the "
+              "short move's settling (more dead-zone and stiction) also lengthens the long move's rise. The families "
+              "available here cannot give both; a pressure-dependent model (the physics plant of issue 9) may."]
     L += ["", "A claim that does not hold here may still hold on the rig: the identified model is linear and has none "
           "of the dead-zone, friction and delay that, on the rig, slow CMPC and give PFC-O its steady-state error "
           "(see `ngmpc montecarlo --controller pfc-o`).", ""]

@@ -102,3 +102,56 @@ def claims(rows: list[dict], *, os_tol_pct: float = 0.05, ess_large_mm: float = 
                                                   for c in ("CMPC", "NG-CMPC", "PFC-O")),
           f"{d:g} mm: overshoot {f(g(d, 'PI', 'overshoot_pct'), ' %')}, t_s {f(g(d, 'PI', 't_s_s'))} s") for d in ds])
     return out
+
+
+def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
+    """Table 2 rows on a perturbed plant (one fixed perturbation, e.g. the calibrated plant)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .baselines import baseline_rollout, pfc_params_from_config, pi_params_from_config
+    from .closed_loop import rollout
+    from .design import params_from_config, static_from_config
+    from .model import plant_from_config
+
+    paper = paper_table2()
+    dist = jnp.asarray(cfg.experiment.distances_mm, jnp.float64)
+    B = dist.shape[0]
+    pert = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], (B,) + x.shape[1:]), pert)
+    plant = plant_from_config(cfg.plant)
+    common = dict(steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, perturbation=pert,
+                  perturbation_static=pstatic)
+    rows = []
+    for name, ctrl in CONTROLLERS.items():
+        if ctrl in ("pi", "pfc-o"):
+            p = pi_params_from_config(cfg) if ctrl == "pi" else pfc_params_from_config(cfg)
+            res = baseline_rollout(ctrl, p, dist, plant, u_min=cfg.mpc.u_min, u_max=cfg.mpc.u_max,
+                                   coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup, **common)
+        else:
+            res = rollout(params_from_config(cfg, controller=ctrl), dist, plant, static=static_from_config(cfg), **common)
+        m = res.metrics
+        for i, d in enumerate(cfg.experiment.distances_mm):
+            val = lambda x: None if not math.isfinite(float(x[i])) else float(x[i])  # noqa: E731
+            ref = paper.get((float(d), name), {})
+            rows.append({"distance_mm": float(d), "controller": name, "plant": plant_name, "t_r_s": val(m.rise_time_s),
+                         "t_s_s": val(m.settling_time_s), "overshoot_pct": val(m.overshoot_pct),
+                         "e_ss_mm": val(m.steady_state_error_mm), "paper_t_r_s": ref.get("t_r_s"),
+                         "paper_t_s_s": ref.get("t_s_s"), "paper_overshoot_pct": ref.get("overshoot_pct"),
+                         "paper_e_ss_mm": ref.get("e_ss_mm")})
+    rows.sort(key=lambda r: (r["distance_mm"], list(CONTROLLERS).index(r["controller"])))
+    return rows
+
+
+def calibrated_config(cfg: Config, values: dict) -> dict:
+    """``cfg`` as a raw dict with ``[perturbations]`` fixed at the calibrated values (no noise, no quantisers)."""
+    from .config import config_to_dict
+
+    raw = config_to_dict(cfg)
+    sec = {"pwm_quantise": False, "end_stops": True}
+    for fam, v in values.items():
+        sec[fam] = {"dist": "fixed", "value": float(v) if fam != "delay" else int(v)}
+    for fam in ("pole_shift", "noise_std_mm", "encoder_mm", "gain_extend"):
+        sec[fam] = {"dist": "fixed", "value": 1.0 if fam == "gain_extend" else 0.0}
+    raw["perturbations"] = sec
+    raw["montecarlo"]["overshoot_limit_pct"] = cfg.montecarlo.overshoot_limit_pct
+    return raw

@@ -195,13 +195,25 @@ def test_reproduce_paper(tmp_path):
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader((out / "table2.csv").open()))
-    assert len(rows) == 12 and {r["plant"] for r in rows} == {"nominal"}
+    assert len(rows) == 24 and [r["plant"] for r in rows].count("nominal") == 12
+    assert [r["plant"] for r in rows].count("calibrated") == 12
     for ctrl, name in (("cmpc", "CMPC"), ("ng-cmpc", "NG-CMPC")):
         q = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
                            capture_output=True, text=True, cwd=ROOT)
         for r in json.loads(q.stdout)["results"]:
             row = next(x for x in rows if x["controller"] == name and float(x["distance_mm"]) == r["distance_mm"])
             assert float(row["t_s_s"]) == r["settling_time_s"] and float(row["overshoot_pct"]) == r["overshoot_pct"]
+    # the calibration: it meets 10 % or the report explains what limits it, with the numbers; the calibrated
+    # plant it writes is a config every command accepts, and its CMPC rows agree with the fit's own figures
+    report = (out / "report.md").read_text()
+    err = float(report.split("against the paper: **")[1].split(" %")[0])
+    assert err <= 10.0 or "What limits it" in report
+    cal = load_config(out / "paper_calibrated.toml")
+    assert cal.perturbations.get("gain").is_fixed and cal.perturbations.get("noise_std_mm").value == 0.0
+    for x in rows:
+        if x["plant"] == "calibrated" and x["controller"] == "CMPC":
+            rel = max(abs(float(x["t_r_s"]) / float(x["paper_t_r_s"]) - 1), abs(float(x["t_s_s"]) / float(x["paper_t_s_s"]) - 1))
+            assert rel <= err / 100 + 0.03
     row = next(x for x in rows if x["controller"] == "PFC-O" and float(x["distance_mm"]) == 50.0)
     assert float(row["paper_e_ss_mm"]) == 5.14 and paper_table2()[(150.0, "PI")]["overshoot_pct"] is None
     for f in ("figure6_knl.png", "figure8_step_50.png", "figure8_step_100.png", "figure8_step_150.png", "report.md"):
