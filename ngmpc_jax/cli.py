@@ -40,8 +40,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="run the step experiments of the config")
     _add_common(p)
-    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc", "pi", "pfc-o"],
-                   help="pi and pfc-o are the paper's baselines ([pi], [pfc_o]; jax engine only)")
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc", "mpc", "pi", "pfc-o"],
+                   help="mpc: unconstrained Laguerre MPC; pi and pfc-o: the paper's baselines ([pi], [pfc_o]); "
+                        "these three on the jax engine only")
     p.add_argument("--engine", default="jax", choices=["jax", "realtime"],
                    help="jax: batched JAX rollout; realtime: the NumPy + piqp controller in a plain loop")
     p.add_argument("--distance", dest="distances", action="append", type=float, metavar="MM",
@@ -63,6 +64,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tune", help="gradient-tune k, e_max, R, alpha and the observer poles ([tuning])")
     _add_common(p)
+    p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "pi", "pfc-o"],
+                   help="pi (kp, ki) and pfc-o (clrt_s) are tuned with the same batch, objective and optimiser")
     p.add_argument("--out", metavar="DIR", required=True,
                    help="write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
     p.add_argument("--no-progress", action="store_true")
@@ -84,7 +87,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
     _add_common(p)
     p.add_argument("--out", metavar="DIR", required=True,
-                   help="write table2.csv, figure6_knl.png, figure8_step_<mm>.png and report.md")
+                   help="write table2.csv, figure6_knl.png, figure8_step_<mm>.png, report.md, paper_calibrated.toml")
+    p.add_argument("--no-tune-baselines", action="store_true",
+                   help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
 
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
@@ -135,6 +140,15 @@ def _cmd_reproduce(args, cfg) -> None:
     from .paper import TABLE2_COLUMNS, calibrated_config, claims, perturbed_rows, reproduce
     from .plotting import plot_controllers, plot_knl
 
+    tuned = {}
+    if not args.no_tune_baselines:
+        # The paper gives no PI or PFC-O parameters: tune them with NG-CMPC's batch, objective and optimiser.
+        from tuning.baseline_tune import tune_baseline
+
+        for kind in ("pi", "pfc-o"):
+            o = tune_baseline(cfg, kind, progress=False)
+            tuned[kind] = o
+            cfg = o.tuned_config
     rows, runs = reproduce(cfg)
     found = claims(rows)
     cal = calibrate(cfg)
@@ -155,7 +169,7 @@ def _cmd_reproduce(args, cfg) -> None:
         for d in cfg.experiment.distances_mm:
             plot_controllers(tmp / f"figure8_step_{d:g}.png", cfg.plant.Ts, runs, d,
                              f"step to {d:g} mm on the identified model ({name}; Figure 8)")
-        (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found, cal, cal_found))
+        (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found, cal, cal_found, tuned))
         head = (f"# Calibrated plant: {cfg.source} with fixed perturbations fitted by `ngmpc reproduce-paper` so that\n"
                 f"# simulated CMPC matches the paper's CMPC rise and settling times; worst relative error "
                 f"{100 * cal.error:.1f} % (target 10 %).\n\n")
@@ -167,13 +181,18 @@ def _cmd_reproduce(args, cfg) -> None:
           f"{100 * cal.error:.0f} % (target 10 %; report.md says what limits it). Wrote {args.out}/")
 
 
-def _reproduce_report(cfg, rows, found, cal, cal_found) -> str:
+def _reproduce_report(cfg, rows, found, cal, cal_found, tuned) -> str:
     f = lambda v, s=".3f": "" if v is None else format(v, s)  # noqa: E731
     L = [f"# The paper's comparison in simulation: {cfg.source}", "",
          "Plant: `nominal`, the identified linear model of eq. (1) (no perturbations). CMPC and NG-CMPC use the "
          "config's Table 1 parameters and give exactly what `ngmpc simulate` gives. The paper gives no parameters for "
-         f"PI or PFC-O: they use the config's `[pi]` (kp {cfg.pi.kp:g}, ki {cfg.pi.ki:g}, {cfg.pi.anti_windup}) and "
-         f"`[pfc_o]` (CLRT {cfg.pfc_o.clrt_s:g} s, coincidence {list(cfg.pfc_o.coincidence)}) defaults, not tuned yet. "
+         + ("PI or PFC-O, so both were tuned here with the same scenario batch, objective and optimiser as NG-CMPC "
+            f"(`ngmpc tune --controller pi|pfc-o`): PI kp {cfg.pi.kp:.4g}, ki {cfg.pi.ki:.4g} ({cfg.pi.anti_windup}; "
+            f"objective {tuned['pi'].loss_start:.4g} -> {tuned['pi'].loss_tuned:.4g}), PFC-O CLRT {cfg.pfc_o.clrt_s:.4g} s "
+            f"(coincidence {list(cfg.pfc_o.coincidence)}; objective {tuned['pfc-o'].loss_start:.4g} -> "
+            f"{tuned['pfc-o'].loss_tuned:.4g}). " if tuned else
+            f"PI or PFC-O: they use the config's `[pi]` (kp {cfg.pi.kp:g}, ki {cfg.pi.ki:g}) and `[pfc_o]` (CLRT "
+            f"{cfg.pfc_o.clrt_s:g} s) as given (`--no-tune-baselines`). ") +
          "Rows with `plant = calibrated` use the identified model with fixed perturbations fitted so that CMPC matches "
          "the paper's CMPC column (below; written as `paper_calibrated.toml`).", "",
          "| distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
@@ -234,10 +253,46 @@ def _cmd_tune(args, cfg) -> None:
     from . import __version__
     from .io import atomic_dir
 
+    if args.controller != "ng-cmpc":
+        return _tune_baseline(args, cfg, __version__)
+
     out = tune(cfg, progress=not args.no_progress)
     with atomic_dir(args.out) as tmp:
         write_tune_outputs(tmp, out, cfg, __version__)
     print(summary_line(out, args.out))
+
+
+def _tune_baseline(args, cfg, version) -> None:
+    import numpy as np
+    import tomli_w
+    from tuning.baseline_tune import tune_baseline
+
+    from .config import config_to_dict
+    from .io import atomic_dir
+    from .plotting import plot_loss
+
+    o = tune_baseline(cfg, args.controller, progress=not args.no_progress)
+    with atomic_dir(args.out) as tmp:
+        head = (f"# {args.controller.upper()} tuned by ngmpc-jax {version} from {cfg.source}: objective "
+                f"{o.loss_start:.6g} -> {o.loss_tuned:.6g} (same batch, objective and optimiser as NG-CMPC).\n\n")
+        (tmp / "tuned.toml").write_text(head + tomli_w.dumps(config_to_dict(o.tuned_config)))
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["step", "loss", *o.names])
+        w.writerows([[h[0], *map(repr, h[1:])] for h in o.history])
+        (tmp / "history.csv").write_text(buf.getvalue())
+        plot_loss(tmp / "loss.png", np.array([[h[1]] for h in o.history]), 0,
+                  f"{args.controller.upper()} tuning objective ({Path(cfg.source).name})")
+        L = [f"# {args.controller.upper()} tuning: {cfg.source}", "",
+             "Same scenario batch, per-scenario loss, aggregation and optimiser as `ngmpc tune` for NG-CMPC; no "
+             "linear certification exists for this controller, so there is no stability penalty.", "",
+             "| parameter | start | tuned |", "|---|---|---|"]
+        L += [f"| {k} | {o.start[k]:.5g} | {o.tuned[k]:.5g} |" for k in o.names]
+        L += ["", f"Objective: {o.loss_start:.6g} -> {o.loss_tuned:.6g} in {o.steps_run} steps ({o.wall_s:.1f} s).", ""]
+        (tmp / "report.md").write_text("\n".join(L))
+    print(f"Tuned {args.controller.upper()} ({', '.join(f'{k} {o.start[k]:.4g} -> {o.tuned[k]:.4g}' for k in o.names)}) "
+          f"in {o.steps_run} steps ({o.wall_s:.0f} s): objective {o.loss_start:.4g} -> {o.loss_tuned:.4g}, same batch "
+          f"and objective as NG-CMPC. Wrote {args.out}/")
 
 
 def _cmd_grid(args, cfg) -> None:

@@ -98,10 +98,10 @@ def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
 
 
 def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
-    """Table-1 parameters from a config; ``controller="cmpc"`` sets ``k = 0``."""
-    if controller not in ("ng-cmpc", "cmpc"):
-        raise ValueError(f"controller must be 'ng-cmpc' or 'cmpc', got {controller!r}")
-    k = 0.0 if controller == "cmpc" else cfg.nonlinear_gain.k
+    """Table-1 parameters from a config; ``controller="cmpc"`` (or ``"mpc"``) sets ``k = 0``."""
+    if controller not in ("ng-cmpc", "cmpc", "mpc"):
+        raise ValueError(f"controller must be 'ng-cmpc', 'cmpc' or 'mpc', got {controller!r}")
+    k = 0.0 if controller in ("cmpc", "mpc") else cfg.nonlinear_gain.k
     f = jnp.float64
     return Params(
         k=jnp.asarray(k, f),
@@ -112,8 +112,13 @@ def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
     )
 
 
-def static_from_config(cfg: Config) -> Static:
+def static_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Static:
+    """Shape-fixing settings; ``controller="mpc"`` (unconstrained Laguerre MPC) drops the input limits
+    from the law: the command is ``u(k-1) - K_mpc xs`` whatever its size (the linear plant has no
+    actuator limit, so ``max_abs_u_pwm`` shows what such a command would ask of the valves)."""
     m = cfg.mpc
+    if controller == "mpc":
+        return Static(Np=m.Np, N=m.N, n_constrained=1, u_min=-1e12, u_max=1e12, qp_iterations=m.qp_iterations)
     return Static(Np=m.Np, N=m.N, n_constrained=m.n_constrained, u_min=m.u_min,
                   u_max=m.u_max, du_min=m.du_min, du_max=m.du_max,
                   qp_iterations=m.qp_iterations)

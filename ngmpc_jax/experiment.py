@@ -24,7 +24,7 @@ from .stability import closed_loop_matrix, knl_stability_bound, perturbed_loop_s
 
 __all__ = ["design_summary", "simulate", "CONTROLLERS", "ENGINES"]
 
-CONTROLLERS = ("ng-cmpc", "cmpc", "pi", "pfc-o")
+CONTROLLERS = ("ng-cmpc", "cmpc", "mpc", "pi", "pfc-o")
 ENGINES = ("jax", "realtime")
 
 
@@ -114,7 +114,7 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         if not (0.0 < x <= cfg.plant.stroke_mm) or not math.isfinite(x):
             raise ConfigError(f"--distance must be in (0, {cfg.plant.stroke_mm:g}] mm (the stroke), got {x:g}")
     if engine == "realtime":
-        if controller in ("pi", "pfc-o"):
+        if controller in ("pi", "pfc-o", "mpc"):
             raise ConfigError(f"--engine realtime runs NG-CMPC and CMPC only, not {controller}")
         return _simulate_realtime(cfg, controller, dist, trajectories)
     plant = plant_from_config(cfg.plant)
@@ -122,7 +122,7 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         res = _baseline(cfg, controller, dist, trajectories)
     else:
         res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
-                      plant, static=static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
+                      plant, static=static_from_config(cfg, controller=controller), steps=cfg.steps, Ts=cfg.plant.Ts,
                       band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
                       trajectories=trajectories)
     results = []

@@ -191,7 +191,8 @@ def test_reproduce_paper(tmp_path):
     from .conftest import ROOT
 
     out = tmp_path / "repro"
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "reproduce-paper", str(PAPER), "--out", str(out)],
+    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "reproduce-paper", str(PAPER), "--out", str(out),
+                        "--set", "tuning.n_plants=2", "--set", "tuning.steps=5", "--set", "tuning.restarts=1"],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader((out / "table2.csv").open()))
@@ -206,6 +207,7 @@ def test_reproduce_paper(tmp_path):
     # the calibration: it meets 10 % or the report explains what limits it, with the numbers; the calibrated
     # plant it writes is a config every command accepts, and its CMPC rows agree with the fit's own figures
     report = (out / "report.md").read_text()
+    assert "tuned here with the same scenario batch, objective and optimiser" in report
     err = float(report.split("against the paper: **")[1].split(" %")[0])
     assert err <= 10.0 or "What limits it" in report
     cal = load_config(out / "paper_calibrated.toml")
@@ -229,3 +231,51 @@ def test_reproduce_paper(tmp_path):
     assert got["NG-CMPC is faster than PFC-O"] == (False, 1)   # PFC-O never settles: NG-CMPC is faster at 50 mm only
     assert got["PFC-O leaves a large steady-state error (above 1 mm)"] == (True, 2)
     assert got["PI overshoots by more than 20 % and settles slowest"] == (False, 0)  # PFC-O never settles: slower
+
+
+def test_baselines_tuned_with_the_same_tuner(tmp_path):
+    """PI and PFC-O tuned on the NG-CMPC tuner's batch and objective: the best iterate is no worse than
+    the start, inside the bounds, and written back into a config every command accepts."""
+    import subprocess
+    import sys
+
+    from tuning.baseline_tune import BOUNDS, tune_baseline
+
+    from .conftest import ROOT
+
+    over = ["experiment.duration_s=2.0", "tuning.n_plants=2", "tuning.steps=8", "tuning.restarts=2"]
+    cfg = load_config(PAPER, over)
+    o = tune_baseline(cfg, "pi", progress=False)
+    assert o.loss_tuned <= o.loss_start
+    for k, (lo, hi) in BOUNDS["pi"].items():
+        assert lo <= o.tuned[k] <= hi
+    assert o.tuned_config.pi.kp == o.tuned["kp"] and o.tuned_config.pi.ki == o.tuned["ki"]
+    out = tmp_path / "pfc"
+    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "tune", str(PAPER), "--controller", "pfc-o",
+                        *[a for s in over for a in ("--set", s)], "--out", str(out), "--no-progress"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    assert (out / "history.csv").read_text().splitlines()[0] == "step,loss,clrt_s"
+    tuned = load_config(out / "tuned.toml")
+    q = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(out / "tuned.toml"), "--controller", "pfc-o"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert q.returncode == 0 and tuned.pfc_o.clrt_s > 0
+
+
+def test_unconstrained_mpc_against_numpy_loop(paper_cfg):
+    """``--controller mpc``: the Laguerre MPC law without input limits equals the plain NumPy loop with
+    infinite limits (and so asks for more than the valves' 255 counts on long moves)."""
+    from ngmpc_jax.experiment import simulate
+
+    from . import reference as ref
+
+    out = simulate(paper_cfg, controller="mpc", trajectories=True)["results"]
+    plant = ng.plant_from_config(paper_cfg.plant)
+    d = ng.make_design(plant, ng.params_from_config(paper_cfg, controller="mpc"), ng.static_from_config(paper_cfg))
+    Ap, Bp, Cp = (np.asarray(x) for x in plant)
+    for row in out:
+        ys, us = ref.closed_loop_numpy(Ap, Bp, Cp, np.asarray(d.K_mpc), np.asarray(d.K_obs), row["distance_mm"],
+                                       paper_cfg.steps, 0.0, 1.0, u_min=-np.inf, u_max=np.inf)
+        np.testing.assert_allclose(row["u_pwm"], us, atol=1e-9 * (1 + np.abs(us).max()))
+        np.testing.assert_allclose(row["y_mm"], ys, atol=1e-9 * (1 + np.abs(ys).max()))
+    assert max(r["max_abs_u_pwm"] for r in out) > 255.0
