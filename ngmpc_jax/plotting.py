@@ -11,19 +11,12 @@ import numpy as np  # noqa: E402
 __all__ = ["plot_step_responses"]
 
 
-def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> None:
-    """Position and valve command against time for each distance, as the paper's Figure 8."""
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
-                                     gridspec_kw={"height_ratios": [3, 1.4]})
-    for row in results:
-        y = np.asarray(row["y_mm"])
-        t = np.arange(y.size) * Ts
-        line, = ax_y.plot(t, y, label=f"{row['distance_mm']:g} mm")
-        ax_y.axhline(row["distance_mm"], color=line.get_color(), lw=0.6, ls="--")
-        ax_u.plot(t, row["u_pwm"], color=line.get_color(), lw=0.8)
-    t_end = max(np.asarray(r["y_mm"]).size for r in results) * Ts
-    settle = [r["settling_time_s"] for r in results if r["settling_time_s"] is not None]
-    ax_y.set_xlim(0, min(t_end, max(3.0, 2.5 * max(settle, default=1.0))))
+def _step_figure():
+    """A position panel over a valve-command panel, sharing the time axis (the paper's Figure 8 layout)."""
+    return plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
+
+
+def _finish_step_figure(fig, ax_y, ax_u, path, title: str) -> None:
     ax_y.set_ylabel("position y [mm]")
     ax_y.set_title(title)
     ax_y.legend(loc="lower right")
@@ -34,6 +27,21 @@ def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> Non
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> None:
+    """Position and valve command against time for each distance, as the paper's Figure 8."""
+    fig, (ax_y, ax_u) = _step_figure()
+    for row in results:
+        y = np.asarray(row["y_mm"])
+        t = np.arange(y.size) * Ts
+        line, = ax_y.plot(t, y, label=f"{row['distance_mm']:g} mm")
+        ax_y.axhline(row["distance_mm"], color=line.get_color(), lw=0.6, ls="--")
+        ax_u.plot(t, row["u_pwm"], color=line.get_color(), lw=0.8)
+    t_end = max(np.asarray(r["y_mm"]).size for r in results) * Ts
+    settle = [r["settling_time_s"] for r in results if r["settling_time_s"] is not None]
+    ax_y.set_xlim(0, min(t_end, max(3.0, 2.5 * max(settle, default=1.0))))
+    _finish_step_figure(fig, ax_y, ax_u, path, title)
 
 
 def plot_histograms(path, metrics: dict, names, title: str) -> None:
@@ -186,7 +194,7 @@ def plot_knl(path, k: float, e_max: float, title: str) -> None:
 
 def plot_controllers(path, Ts: float, runs: dict, distance: float, title: str) -> None:
     """Step responses of several controllers at one distance, as the paper's Figure 8."""
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
+    fig, (ax_y, ax_u) = _step_figure()
     t_end = 1.0
     for name, results in runs.items():
         row = next(r for r in results if r["distance_mm"] == distance)
@@ -198,13 +206,4 @@ def plot_controllers(path, Ts: float, runs: dict, distance: float, title: str) -
             t_end = max(t_end, row["settling_time_s"])
     ax_y.axhline(distance, color="k", lw=0.6, ls="--")
     ax_y.set_xlim(0, min(t.max(), 1.5 * t_end + 0.5))
-    ax_y.set_ylabel("position y [mm]")
-    ax_y.set_title(title)
-    ax_y.legend(loc="lower right")
-    ax_y.grid(alpha=0.3)
-    ax_u.set_ylabel("u [PWM]")
-    ax_u.set_xlabel("time [s]")
-    ax_u.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish_step_figure(fig, ax_y, ax_u, path, title)
