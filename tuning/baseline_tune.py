@@ -23,6 +23,7 @@ from ngmpc_jax.config import Config, config_to_dict, parse_config
 
 from .batch import make_batch
 from .objective import aggregate, scenario_loss
+from .params import log_squash, log_unsquash
 from .tune import optimiser_settings
 from .tuner import optimise, restart_starts
 
@@ -32,16 +33,15 @@ BOUNDS = {"pi": {"kp": (0.1, 50.0), "ki": (0.01, 50.0)}, "pfc-o": {"clrt_s": (0.
 
 
 def _to_phys(theta: dict, bounds: dict) -> dict:
-    return {k: jnp.exp(jnp.log(lo) + (jnp.log(hi) - jnp.log(lo)) * jax.nn.sigmoid(theta[k]))
-            for k, (lo, hi) in bounds.items()}
+    return {k: log_squash(theta[k], lo, hi) for k, (lo, hi) in bounds.items()}
 
 
 def _to_theta(values: dict, bounds: dict) -> dict:
+    """Starting values clipped just inside the bounds, then unsquashed."""
     out = {}
     for k, (lo, hi) in bounds.items():
-        f = (np.log(values[k]) - np.log(lo)) / (np.log(hi) - np.log(lo))
-        f = float(np.clip(f, 1e-6, 1 - 1e-6))
-        out[k] = jnp.asarray(np.log(f) - np.log1p(-f))
+        x = float(np.clip(values[k], lo * (hi / lo) ** 1e-6, hi * (lo / hi) ** 1e-6))
+        out[k] = log_unsquash(jnp.asarray(x), lo, hi)
     return out
 
 
@@ -64,8 +64,7 @@ def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineO
     bounds = BOUNDS[kind]
     t = cfg.tuning
     batch = make_batch(cfg, t.n_plants, t.seed)
-    data = {"distances_mm": batch.distances_mm, "perturbation": batch.perturbation, "plant": batch.plant,
-            "design_plant": batch.design_plant}
+    data = batch.data()
     base = pi_params_from_config(cfg) if kind == "pi" else pfc_params_from_config(cfg)
     start = {k: float(getattr(base, k)) for k in bounds}
 

@@ -51,6 +51,11 @@ class TuningBatch:
     def size(self) -> int:
         return int(self.distances_mm.shape[0])
 
+    def data(self) -> dict:
+        """The arrays, as the explicit ``data`` argument of a loss (not captured as constants)."""
+        return {"distances_mm": self.distances_mm, "perturbation": self.perturbation, "plant": self.plant,
+                "design_plant": self.design_plant}
+
 
 def differentiable_scenarios(scen: ScenarioSet) -> ScenarioSet:
     """The encoder quantiser as additive noise (module docstring); other values unchanged."""

@@ -42,11 +42,13 @@ class Calibration:
 
 
 def perturbation_of(values: dict, B: int) -> tuple[Perturbation, PerturbationStatic]:
-    """The :class:`Perturbation` of fixed family values for ``B`` scenarios (no noise, no quantisers)."""
-    f = lambda name, default: jnp.full((B,), float(values.get(name, default)))  # noqa: E731
+    """The :class:`Perturbation` of family values (scalars, or ``(B,)`` arrays) for ``B`` scenarios,
+    no noise, no quantisers."""
+    f = lambda name, default: jnp.broadcast_to(jnp.asarray(values.get(name, default), jnp.float64), (B,))  # noqa: E731
+    delay = jnp.broadcast_to(jnp.asarray(np.round(values.get("delay", 0)), jnp.int32), (B,))
     pert = Perturbation(f("gain", 1.0), f("gain_extend", 1.0), f("gain_retract", 1.0), f("deadzone_extend", 0.0),
-                        f("deadzone_retract", 0.0), jnp.full((B,), int(round(values.get("delay", 0))), jnp.int32),
-                        f("stiction", 0.0), f("coulomb", 0.0), jnp.zeros(B), jnp.zeros(B), jnp.zeros((B, 2), jnp.uint32))
+                        f("deadzone_retract", 0.0), delay, f("stiction", 0.0), f("coulomb", 0.0), jnp.zeros(B),
+                        jnp.zeros(B), jnp.zeros((B, 2), jnp.uint32))
     ps = PerturbationStatic(max_delay=MAX_DELAY, deadzone=True, gain=True, friction=True, end_stops=True,
                             stroke_mm=200.0, companion=True)
     return pert, ps
@@ -54,13 +56,7 @@ def perturbation_of(values: dict, B: int) -> tuple[Perturbation, PerturbationSta
 
 def _score(cfg: Config, X: np.ndarray, dist: np.ndarray, tr_ref, ts_ref, steps: int):
     n, nd = X.shape[0], dist.size
-    rep = lambda x: jnp.asarray(np.repeat(x, nd))  # noqa: E731
-    one, z = jnp.ones(n * nd), jnp.zeros(n * nd)
-    col = {name: X[:, i] for i, name in enumerate(FAMILIES)}
-    pert = Perturbation(rep(col["gain"]), one, rep(col["gain_retract"]), rep(col["deadzone_extend"]),
-                        rep(col["deadzone_retract"]), rep(np.round(col["delay"])).astype(jnp.int32), rep(col["stiction"]),
-                        rep(col["coulomb"]), z, z, jnp.zeros((n * nd, 2), jnp.uint32))
-    _, ps = perturbation_of({}, 1)
+    pert, ps = perturbation_of({name: np.repeat(X[:, i], nd) for i, name in enumerate(FAMILIES)}, n * nd)
     res = rollout(params_from_config(cfg, controller="cmpc"), np.tile(dist, n), plant_from_config(cfg.plant),
                   static=static_from_config(cfg), steps=steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band,
                   dtype="float32", perturbation=pert, perturbation_static=ps, smooth=False)

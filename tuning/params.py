@@ -70,6 +70,16 @@ def _logit(p):
     return jnp.log(p) - jnp.log1p(-p)
 
 
+def log_squash(t, lo: float, hi: float):
+    """``exp(log lo + (log hi - log lo) sigmoid(t))``: any real ``t`` into ``(lo, hi)``, log-scaled."""
+    return jnp.exp(jnp.log(lo) + (jnp.log(hi) - jnp.log(lo)) * jax.nn.sigmoid(t))
+
+
+def log_unsquash(x, lo: float, hi: float):
+    """The inverse of :func:`log_squash` (``lo < x < hi``)."""
+    return _logit((jnp.log(x) - jnp.log(lo)) / (jnp.log(hi) - jnp.log(lo)))
+
+
 def to_params(theta: dict, base: Params, space: TuningSpace) -> Params:
     """Physical parameters from the unconstrained ``theta`` (differentiable)."""
     out = base._asdict()
@@ -77,7 +87,7 @@ def to_params(theta: dict, base: Params, space: TuningSpace) -> Params:
         t = theta[name]
         lo, hi = getattr(space, name)
         if name in _LOG:
-            out[name] = jnp.exp(jnp.log(lo) + (jnp.log(hi) - jnp.log(lo)) * jax.nn.sigmoid(t))
+            out[name] = log_squash(t, lo, hi)
         elif name == "alpha":
             out[name] = lo + (hi - lo) * jax.nn.sigmoid(t)
         else:
@@ -95,7 +105,7 @@ def to_theta(params: Params, space: TuningSpace) -> dict:
         x = jnp.asarray(getattr(params, name), jnp.float64)
         lo, hi = getattr(space, name)
         if name in _LOG:
-            theta[name] = _logit((jnp.log(x) - jnp.log(lo)) / (jnp.log(hi) - jnp.log(lo)))
+            theta[name] = log_unsquash(x, lo, hi)
         elif name == "alpha":
             theta[name] = _logit((x - lo) / (hi - lo))
         else:

@@ -70,9 +70,7 @@ class TuningProblem:
         backward scan communicates every sample), while placing restarts on separate
         devices gained only 10 %. Large studies scale through the Monte Carlo instead.
         """
-        b = self.batch
-        return {"distances_mm": b.distances_mm, "perturbation": b.perturbation, "plant": b.plant,
-                "design_plant": b.design_plant}
+        return self.batch.data()
 
     def loss(self, theta, data: dict) -> tuple:
         """``(objective, Terms)`` of one ``theta`` (traceable; no leading restart axis)."""
