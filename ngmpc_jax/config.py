@@ -47,6 +47,7 @@ __all__ = [
     "TuningWeights",
     "PIConfig",
     "PFCOConfig",
+    "PhysicsPlantConfig",
     "GridConfig",
     "GridAxis",
     "TUNABLE",
@@ -85,6 +86,7 @@ class PlantConfig:
     Ts: float = 0.01
     supply_pressure_MPa: float = 0.6
     stroke_mm: float = 200.0
+    kind: str = "arx"   # the simulated plant: "arx" (Ap, Bp, Cp) or "physics" ([physics_plant])
 
     @property
     def n(self) -> int:
@@ -167,7 +169,16 @@ PERTURBATION_FAMILIES = {
     "coulomb": (0.0, 0.0, False, "Coulomb friction loss, PWM counts"),
     "encoder_mm": (0.0, 0.0, False, "encoder resolution, mm (0: none)"),
     "noise_std_mm": (0.0, 0.0, False, "measurement noise standard deviation, mm"),
+    # Families of the physics plant (plant.kind = "physics"); appended, so the streams above keep their seeds.
+    "payload_kg": (0.0, 0.0, False, "payload on the rod, kg (physics plant)"),
+    "supply_scale": (1.0, 0.0, False, "factor on the gauge supply pressure (physics plant)"),
+    "friction_scale": (1.0, 0.0, False, "factor on every friction force (physics plant)"),
+    "conductance_scale": (1.0, 0.0, False, "factor on both valves' sonic conductance (physics plant)"),
 }
+# Families that act only on one kind of plant (the others, delay, encoder and noise, act on both).
+LINEAR_ONLY_FAMILIES = ("gain", "gain_extend", "gain_retract", "pole_shift", "deadzone_extend", "deadzone_retract",
+                        "stiction", "coulomb")
+PHYSICS_ONLY_FAMILIES = ("payload_kg", "supply_scale", "friction_scale", "conductance_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,6 +192,37 @@ class PerturbationsConfig:
             if k == name:
                 return v
         return Distribution("fixed", value=float(PERTURBATION_FAMILIES[name][0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsPlantConfig:
+    """The physics model of the rig (:mod:`ngmpc_jax.physics`), used when ``plant.kind = "physics"``.
+
+    Stroke, supply pressure (gauge) and ``Ts`` come from ``[plant]``. The defaults are this
+    rig's (paper, section 2), calibrated as docs/physics-plant.md describes; each is argued
+    in configs/physics.toml.
+    """
+
+    bore_mm: float = 40.0                   # ISO 15552 pairs the paper's 16 mm rod with a 40 mm bore
+    rod_mm: float = 16.0                    # the paper's rod diameter
+    dead_volume_1_cm3: float = 5.0          # ports, cushion and the valve's outlet: valves sit on the cylinder ends
+    dead_volume_2_cm3: float = 5.0
+    moving_mass_kg: float = 0.8             # piston, 16 mm steel rod and the encoder's laser-stripe fixture
+    atmosphere_kPa: float = 101.325
+    temperature_K: float = 293.15           # supply and chamber air at room temperature
+    kappa: float = 1.2                      # polytropic exponent, between isothermal (1) and adiabatic (1.4)
+    conductance_dm3_s_bar: float = 0.2      # ISO 6358 sonic conductance C of each valve path
+    critical_ratio: float = 0.35            # ISO 6358 b of a small poppet solenoid valve
+    valve_delay_ms: float = 1.0             # opening delay: shorter PWM pulses do not open the valve
+    pwm_period_ms: float = 10.0             # one PWM period per control sample
+    coulomb_N: float = 20.0                 # seal friction, about 3 % of the 754 N a 40 mm bore makes at 0.6 MPa
+    static_N: float = 30.0                  # breakaway force
+    stribeck_velocity_mm_s: float = 10.0
+    viscous_N_s_m: float = 40.0
+    friction: str = "exact"                 # "exact" stick/slip, or "smooth" (tanh; for gradients)
+    smooth_velocity_mm_s: float = 10.0      # tanh width of the smooth friction (6 % of full speed)
+    substeps: int = 10                      # integrator steps per sample (1 ms)
+    initial_position_mm: float = 0.0        # the experiments start fully retracted
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,6 +353,7 @@ class Config:
     tuning: TuningConfig = TuningConfig()
     pi: PIConfig = PIConfig()
     pfc_o: PFCOConfig = PFCOConfig()
+    physics_plant: PhysicsPlantConfig = PhysicsPlantConfig()
     source: str = "<dict>"
 
     @property
@@ -330,6 +373,7 @@ _SECTIONS: dict[str, type] = {
     "tuning": TuningConfig,
     "pi": PIConfig,
     "pfc_o": PFCOConfig,
+    "physics_plant": PhysicsPlantConfig,
 }
 # Sections later issues add; accepted and kept verbatim so a config written for a
 # newer feature still loads for the commands that do not use it.
@@ -443,7 +487,8 @@ def _parse_plant(raw: dict) -> PlantConfig:
     _check(p > 0, "plant.supply_pressure_MPa", "> 0", p)
     stroke = _number("plant.stroke_mm", s.get("stroke_mm", 200.0))
     _check(stroke > 0, "plant.stroke_mm", "> 0 mm", stroke)
-    plant = PlantConfig(Ap=Ap, Bp=Bp, Cp=Cp, Ts=Ts, supply_pressure_MPa=p, stroke_mm=stroke)
+    kind = _choice("plant.kind", s.get("kind", "arx"), ("arx", "physics"))
+    plant = PlantConfig(Ap=Ap, Bp=Bp, Cp=Cp, Ts=Ts, supply_pressure_MPa=p, stroke_mm=stroke, kind=kind)
     _check_model(plant)
     return plant
 
@@ -807,6 +852,52 @@ def _parse_pfc_o(raw: dict, plant: PlantConfig) -> PFCOConfig:
     return PFCOConfig(clrt_s=clrt, coincidence=tuple(sorted(hs)), observer_poles=poles)
 
 
+_PHYSICS_POSITIVE = ("bore_mm", "rod_mm", "dead_volume_1_cm3", "dead_volume_2_cm3", "moving_mass_kg", "atmosphere_kPa",
+                     "temperature_K", "pwm_period_ms", "stribeck_velocity_mm_s", "smooth_velocity_mm_s")
+_PHYSICS_NONNEGATIVE = ("conductance_dm3_s_bar", "valve_delay_ms", "coulomb_N", "static_N", "viscous_N_s_m",
+                        "initial_position_mm")
+
+
+def _parse_physics_plant(raw: dict, plant: PlantConfig) -> PhysicsPlantConfig:
+    s = _section(raw, "physics_plant", required=False)
+    d = PhysicsPlantConfig()
+    kw: dict[str, Any] = {}
+    sec = "physics_plant"
+    for key in _PHYSICS_POSITIVE:
+        kw[key] = _number(f"{sec}.{key}", s.get(key, getattr(d, key)))
+        _check(kw[key] > 0, f"{sec}.{key}", "> 0", kw[key])
+    for key in _PHYSICS_NONNEGATIVE:
+        kw[key] = _number(f"{sec}.{key}", s.get(key, getattr(d, key)))
+        _check(kw[key] >= 0, f"{sec}.{key}", ">= 0", kw[key])
+    _check(kw["rod_mm"] < kw["bore_mm"], f"{sec}.rod_mm", f"< physics_plant.bore_mm ({_fmt(kw['bore_mm'])})",
+           kw["rod_mm"])
+    kw["kappa"] = _number(f"{sec}.kappa", s.get("kappa", d.kappa))
+    _check(1.0 < kw["kappa"] <= 1.4, f"{sec}.kappa", "in (1, 1.4] (between isothermal and adiabatic)", kw["kappa"])
+    kw["critical_ratio"] = _number(f"{sec}.critical_ratio", s.get("critical_ratio", d.critical_ratio))
+    _check(0 <= kw["critical_ratio"] < 0.999, f"{sec}.critical_ratio", "in [0, 0.999)", kw["critical_ratio"])
+    _check(kw["valve_delay_ms"] < kw["pwm_period_ms"], f"{sec}.valve_delay_ms",
+           f"< physics_plant.pwm_period_ms ({_fmt(kw['pwm_period_ms'])})", kw["valve_delay_ms"])
+    _check(kw["static_N"] >= kw["coulomb_N"], f"{sec}.static_N", f">= physics_plant.coulomb_N ({_fmt(kw['coulomb_N'])})",
+           kw["static_N"])
+    _check(kw["initial_position_mm"] <= plant.stroke_mm, f"{sec}.initial_position_mm",
+           f"inside the stroke [0, {_fmt(plant.stroke_mm)}] mm", kw["initial_position_mm"])
+    kw["friction"] = _choice(f"{sec}.friction", s.get("friction", d.friction), ("exact", "smooth"))
+    kw["substeps"] = _integer(f"{sec}.substeps", s.get("substeps", d.substeps))
+    _check(1 <= kw["substeps"] <= 1000, f"{sec}.substeps", "in [1, 1000]", kw["substeps"])
+    return PhysicsPlantConfig(**kw)
+
+
+def _check_families(plant: PlantConfig, pc: PerturbationsConfig) -> None:
+    """A perturbation family that does not act on the simulated plant must stay at its nominal value."""
+    other = PHYSICS_ONLY_FAMILIES if plant.kind == "arx" else LINEAR_ONLY_FAMILIES
+    for name in other:
+        dist = pc.get(name)
+        if not (dist.is_fixed and dist.value == PERTURBATION_FAMILIES[name][0]):
+            need = "physics" if plant.kind == "arx" else "arx"
+            raise ConfigError(f"perturbations.{name} acts on the {need} plant only; with plant.kind = "
+                              f"{plant.kind!r} leave it out")
+
+
 def parse_config(raw: dict, source: str = "<dict>") -> Config:
     """Validate a raw TOML dictionary into a :class:`Config`."""
     if not isinstance(raw, dict):
@@ -824,7 +915,8 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
     cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
                  experiment=exp, perturbations=_parse_perturbations(raw),
                  montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), pi=_parse_pi(raw),
-                 pfc_o=_parse_pfc_o(raw, plant), source=source)
+                 pfc_o=_parse_pfc_o(raw, plant), physics_plant=_parse_physics_plant(raw, plant), source=source)
+    _check_families(plant, cfg.perturbations)
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg
