@@ -28,6 +28,7 @@ FULL = {
     "gradient": ["gradient", "--scenarios", "4096", "--steps", "2000"],
     "montecarlo_1": ["montecarlo", "--n", "200000", "--steps", "2000", "--devices", "1"],
     "montecarlo_all": ["montecarlo", "--n", "200000", "--steps", "2000"],
+    "montecarlo_physics": ["montecarlo", "--config", "configs/physics.toml", "--n", "32768", "--steps", "2000"],
     "realtime": ["realtime", "--steps", "10000", "--n-constrained", "3"],
     "export": ["export"],
     "compile": ["compile"],
@@ -43,6 +44,7 @@ QUICK = {
     "gradient": ["gradient", "--scenarios", "12", "--steps", "40", "--repeats", "1"],
     "montecarlo_1": ["montecarlo", "--n", "40", "--steps", "50", "--chunk", "16", "--devices", "1"],
     "montecarlo_all": ["montecarlo", "--n", "40", "--steps", "50", "--chunk", "16"],
+    "montecarlo_physics": ["montecarlo", "--config", "configs/physics.toml", "--n", "24", "--steps", "50", "--chunk", "16"],
     "realtime": ["realtime", "--steps", "200"],
     "export": ["export", "--repeats", "2", "--verify-repeats", "1"],
     "compile": ["compile"],
@@ -81,6 +83,8 @@ def targets(r: dict) -> list[tuple]:
         ("rollout compile (s)", r["compile"]["rollout_compile_s"], "< 5", r["compile"]["rollout_compile_s"] < 5),
         ("real-time step p99, Python + piqp (us)", r["realtime"]["p99_us"], "< 200", r["realtime"]["p99_us"] < 200),
         ("real-time step p99, generated C (us)", c_p99_us, "< 2", c_p99_us < 2),
+        ("Monte Carlo with the physics plant (scenario-steps/s)", r["montecarlo_physics"]["scenario_steps_per_s"],
+         ">= 1e6", r["montecarlo_physics"]["scenario_steps_per_s"] >= 1e6),
     ]
 
 
@@ -137,7 +141,9 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
             (f"hand-written C, float32, {r['c_loop']['threads']} OpenMP threads", r["c_loop"]["scenario_steps_per_s"], "c_loop"),
             ("NumPy + piqp (qpsolvers), one scenario", npl, "numpy_loop"),
             ("Monte Carlo, 1 device (all perturbations, 1 distance)", r["montecarlo_1"]["scenario_steps_per_s"], "montecarlo_1"),
-            (f"Monte Carlo, {r['montecarlo_all']['devices']} devices", r["montecarlo_all"]["scenario_steps_per_s"], "montecarlo_all")]
+            (f"Monte Carlo, {r['montecarlo_all']['devices']} devices", r["montecarlo_all"]["scenario_steps_per_s"], "montecarlo_all"),
+            (f"Monte Carlo, physics plant (10 ROS2 sub-steps per sample), {r['montecarlo_physics']['devices']} devices",
+             r["montecarlo_physics"]["scenario_steps_per_s"], "montecarlo_physics")]
     for name, v, key in rows:
         L.append(f"| {name} | {v:.3g} | {v / npl:,.0f}x | `{r[key]['command']}` |")
     g = r["gradient"]

@@ -41,12 +41,12 @@ import jax
 import jax.numpy as jnp
 
 from . import metrics as _m
+from . import plants
 from ._soa import dot, matvec, split
-from .closed_loop import _FLOAT_FIELDS, RolloutResult
-from .model import Plant, plant_init, plant_output
+from .closed_loop import _FLOAT_FIELDS, RolloutResult, _plants
+from .model import Plant
 from .observer import observer_gain
-from .perturbations import (Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_init,
-                            perturbed_measure, perturbed_step)
+from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
 
 __all__ = ["PIParams", "PFCParams", "pi_params_from_config", "pfc_params_from_config", "pfc_design",
            "baseline_rollout", "BASELINES"]
@@ -134,10 +134,10 @@ def _single(params, r, pert: Perturbation, plant: Plant, design_plant: Plant, *,
             u_min: float, u_max: float, steps: int, Ts: float, band: float, dtype, trajectories: bool,
             pstatic: PerturbationStatic):
     f64 = jnp.dtype(jnp.float64)
-    pl = Plant(*(split(jnp.asarray(x, f64)) for x in plant))
+    pl = plants.prepare(plant)
     pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(f64) for f in _FLOAT_FIELDS})
     inv_q = encoder_inverse(pert.encoder_mm)
-    n = len(pl.Ap)
+    n = len(design_plant.Ap)
     ss = _m.ss_window_samples(Ts, steps)
     r = jnp.asarray(r, dtype)
     if kind == "pi":
@@ -150,19 +150,19 @@ def _single(params, r, pert: Perturbation, plant: Plant, design_plant: Plant, *,
 
     def body(carry, k):
         xp, c, u_prev, mc = carry
-        y_rod = plant_output(pl, xp.plant)
+        y_rod = plants.output(pl, xp)
         y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
         if kind == "pi":
             c, u = _pi_step(p, anti_windup, u_min, u_max, Ts, c, y, r)
         else:
             c, u = _pfc_step(d, pm, u_min, u_max, c, y, r)
-        xp = perturbed_step(pl, pert, pstatic, xp, u.astype(f64))
+        xp = plants.step(pl, pert, pstatic, xp, u.astype(f64))
         # Metrics are of the rod's true position, as in the NG-CMPC rollout.
         y_true = y_rod.astype(dtype)
         mc = _m.metrics_update(mc, y_true, u, u - u_prev, r, Ts=Ts, band=band, steps=steps, ss_samples=ss)
         return (xp, c, u, mc), ((y_true, u) if trajectories else None)
 
-    init = (perturbed_init(plant_init(n, f64), pstatic), c0, jnp.zeros((), dtype), _m.metrics_init(dtype))
+    init = (plants.init(pl, pstatic), c0, jnp.zeros((), dtype), _m.metrics_init(dtype))
     (_, _, _, mc), traj = jax.lax.scan(body, init, jnp.arange(steps, dtype=jnp.int32))
     exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
     ys, us = traj if trajectories else (None, None)
@@ -176,7 +176,7 @@ def _rollout_jit(params, distances_mm, perturbation, plant, design_plant, *, kin
     fn = functools.partial(_single, design_plant=design_plant, kind=kind, coincidence=coincidence,
                            anti_windup=anti_windup, u_min=u_min, u_max=u_max, steps=steps, Ts=Ts, band=band,
                            dtype=jnp.dtype(dtype), trajectories=trajectories, pstatic=pstatic)
-    plant_axis = 0 if plant.Ap.ndim == 3 else None
+    plant_axis = plants.batch_axis(plant)
     return jax.vmap(fn, in_axes=(None, 0, 0, plant_axis))(params, distances_mm, perturbation, plant)
 
 
@@ -196,13 +196,8 @@ def baseline_rollout(kind: str, params, distances_mm, plant: Plant, design_plant
         raise ValueError(f"kind must be one of {BASELINES}, got {kind!r}")
     f64 = jnp.float64
     params = jax.tree.map(lambda x: jnp.asarray(x, f64), params)
-    plant = Plant(*(jnp.asarray(x, f64) for x in plant))
-    if design_plant is None:
-        if plant.Ap.ndim == 3:
-            raise ValueError("design_plant (the nominal model) is required when plant is batched")
-        design_plant = plant
-    design_plant = Plant(*(jnp.asarray(x, f64) for x in design_plant))
     dist = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
+    plant, design_plant = _plants(plant, design_plant, dist.shape[0])
     if perturbation is None:
         nom = nominal_perturbation()
         perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (dist.shape[0],) + x.shape), nom)

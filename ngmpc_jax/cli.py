@@ -91,6 +91,15 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
 
+    p = sub.add_parser("identify", help="identify ARX(3) on the physics plant as the paper did (section 3)")
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", required=True,
+                   help="writes identified.toml, identification.json, identification.csv, identification.png")
+    p.add_argument("--samples", type=int, default=2000, help="excitation samples (default 2000, as the paper)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the step sequence")
+    p.add_argument("--nb", type=int, default=1, help="numerator terms (default 1: the form of eq. 1)")
+    p.add_argument("--nk", type=int, default=3, help="input delay in samples (default 3: the form of eq. 1)")
+
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
     return parser
@@ -431,7 +440,54 @@ def _cmd_simulate(args, cfg) -> None:
         print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
 
 
-_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
+def _cmd_identify(args, cfg) -> None:
+    import tomli_w
+
+    from .config import ConfigError, config_to_dict, parse_config
+    from .identification import Excitation, identify
+    from .io import atomic_dir, write_json
+    from .plotting import plot_identification
+    from .scenarios import simulated_plant
+
+    if args.samples < 100:
+        raise ConfigError(f"--samples must be >= 100, got {args.samples}")
+    if not (1 <= args.nb and 1 <= args.nk and args.nk + args.nb - 1 <= 3):
+        raise ConfigError(f"--nb and --nk must satisfy 1 <= nk and nk + nb - 1 <= 3 (ARX(3)), got nb={args.nb}, nk={args.nk}")
+    if cfg.plant.kind != "physics":
+        print(f"note: {cfg.source} has plant.kind = 'arx'; identifying the physics plant of its [physics_plant] section")
+    idf = identify(simulated_plant(_physics(cfg)), Excitation(samples=args.samples, seed=args.seed), args.nb, args.nk)
+    summary = {**idf.summary(), "config": cfg.source, "seed": args.seed}
+    raw = config_to_dict(cfg)
+    raw["plant"].update(Ap=idf.Ap.tolist(), Bp=idf.Bp.tolist(), Cp=idf.Cp.tolist(), kind="physics")
+    try:
+        parse_config(raw, source="identified.toml")  # the identified model must make a valid design
+    except ConfigError as exc:
+        raise ConfigError(f"the identified model is not usable: {exc}") from None
+    header = (f"# ARX(3) identified by `ngmpc identify {cfg.source}` (seed {args.seed}, {args.samples} samples):\n"
+              f"# fit {idf.fit_pct:.2f} % (NRMSE of the simulated model), dominant pole {summary['dominant_pole']:.5f}.\n"
+              "# [plant] is the identified model (the controller's design model); plant.kind = 'physics' simulates\n"
+              "# the physics plant of [physics_plant] in closed loop.\n")
+    with atomic_dir(args.out) as tmp:
+        (tmp / "identified.toml").write_text(header + tomli_w.dumps(raw))
+        write_json(tmp / "identification.json", summary)
+        rows = ["k,t_s,u_pwm,y_mm,y_sim_mm"] + [f"{k},{k * cfg.plant.Ts:.6g},{u!r},{y!r},{ys!r}" for k, (u, y, ys) in
+                                               enumerate(zip(idf.u.tolist(), idf.y.tolist(), idf.y_sim.tolist()))]
+        (tmp / "identification.csv").write_text("\n".join(rows) + "\n")
+        plot_identification(tmp / "identification.png", cfg.plant.Ts, idf.u, idf.y, idf.y_sim,
+                            f"ARX(3) identified on the physics plant: fit {idf.fit_pct:.1f} %")
+    poles = ", ".join(f"{p:.4f}" if isinstance(p, float) else f"{p[0]:.4f}{p[1]:+.4f}j" for p in summary["poles"])
+    print(f"identified ARX(3) (nb={args.nb}, nk={args.nk}) on {args.samples} samples: fit {idf.fit_pct:.2f} %, "
+          f"poles {poles}; wrote {args.out}/identified.toml, identification.json, identification.csv, "
+          "identification.png")
+
+
+def _physics(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, kind="physics"))
+
+
+_COMMANDS = {"identify": _cmd_identify, "design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
              "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export, "reproduce-paper": _cmd_reproduce}
 
 

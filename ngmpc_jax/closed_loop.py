@@ -39,12 +39,11 @@ import jax.numpy as jnp
 
 from . import metrics as _m
 from . import sharding
-from ._soa import split
 from .controller import controller_init, controller_step
 from .design import Params, Static, make_design
-from .model import Plant, plant_init, plant_output
-from .perturbations import (Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation,
-                            perturbed_init, perturbed_measure, perturbed_step)
+from . import plants
+from .model import Plant
+from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
 
 __all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched", "LANES"]
 
@@ -77,25 +76,25 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
     design = _cast(make_design(design_plant, params, static), dtype)
     p = _cast(params, dtype)
     pdt = jnp.dtype(jnp.float64)  # the plant is always simulated in float64 (module docstring)
-    pl = Plant(*(split(x) for x in _cast(plant, pdt)))
+    pl = plants.prepare(plant)
     pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(pdt) for f in _FLOAT_FIELDS})
     r = jnp.asarray(r, dtype)
-    n = len(pl.Ap)
+    n_aug = len(design_plant.Ap) + 1
     ss = _m.ss_window_samples(Ts, steps)
     inv_q = encoder_inverse(pert.encoder_mm)  # once per scenario, not per sample
 
     def body(carry, k):
         xp, cs, mc = carry
-        y_rod = plant_output(pl, xp.plant)
+        y_rod = plants.output(pl, xp)
         y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
         cs, (u, du) = controller_step(design, p, static, cs, y, r)
-        xp = perturbed_step(pl, pert, pstatic, xp, u.astype(pdt))
+        xp = plants.step(pl, pert, pstatic, xp, u.astype(pdt))
         # Metrics are of the rod's true position, not of the noisy measurement.
         y_true = y_rod.astype(dtype)
         mc = _m.metrics_update(mc, y_true, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss, smooth=smooth)
         return (xp, cs, mc), ((y_true, u) if trajectories else None)
 
-    init = (perturbed_init(plant_init(n, pdt), pstatic), controller_init(n + 1, dtype), _m.metrics_init(dtype))
+    init = (plants.init(pl, pstatic), controller_init(n_aug, dtype), _m.metrics_init(dtype))
     ks = jnp.arange(steps, dtype=jnp.int32)
     if remat and not trajectories and steps % remat == 0 and steps > remat:
         # Checkpointed blocks of `remat` samples: reverse mode stores one carry per block and
@@ -122,7 +121,8 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     the numbers do not depend on how many there are.
 
     ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with
-    displaced poles); ``perturbation`` (each leaf ``(B,)``, see
+    displaced poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)``
+    leaves; ``design_plant``, the identified model, is then required); ``perturbation`` (each leaf ``(B,)``, see
     :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the plant
     step. Metrics are computed on the rod's true position. ``smooth=False`` skips the
     smooth surrogates (left at zero), which cost transcendentals per sample.
@@ -136,15 +136,9 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     """
     f64 = jnp.float64
     params = _cast(Params(*params), f64)
-    plant = _cast(Plant(*plant), f64)
-    if design_plant is None:
-        if plant.Ap.ndim == 3:
-            raise ValueError("design_plant (the nominal model) is required when plant is batched")
-        design_plant = plant
-    else:
-        design_plant = _cast(Plant(*design_plant), f64)
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     B = distances_mm.shape[0]
+    plant, design_plant = _plants(plant, design_plant, B)
     if perturbation is None:
         nom = nominal_perturbation()
         perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), nom)
@@ -160,7 +154,7 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     batched = {"distances": distances_mm, "perturbation": perturbation}
     shared = {"design_plant": design_plant}
     (batched if params_batched(params) else shared)["params"] = params
-    (batched if plant.Ap.ndim == 3 else shared)["plant"] = plant
+    (batched if plants.batch_axis(plant) == 0 else shared)["plant"] = plant
     batched = sharding.pad_batch(batched, n_pad)
     if local:
         args = {**batched, **shared}
@@ -169,6 +163,21 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
         args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
     out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"])
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
+
+
+def _plants(plant, design_plant, B: int):
+    """Canonical float64 ``(plant, design_plant)``; a physics plant is broadcast to ``(B,)`` leaves."""
+    f64 = jnp.float64
+    if plants.is_physics(plant):
+        if design_plant is None:
+            raise ValueError("design_plant (the identified linear model) is required with a physics plant")
+        return plants.broadcast(plant, B), _cast(Plant(*design_plant), f64)
+    plant = _cast(Plant(*plant), f64)
+    if design_plant is None:
+        if plant.Ap.ndim == 3:
+            raise ValueError("design_plant (the nominal model) is required when plant is batched")
+        return plant, plant
+    return plant, _cast(Plant(*design_plant), f64)
 
 
 def padding(B: int, n_dev: int = 1) -> int:
@@ -201,7 +210,7 @@ def rollout_jit(params: Params, distances_mm, plant: Plant, perturbation: Pertur
                 remat: int = 0) -> RolloutResult:
     """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
     p_axis = 0 if params_batched(params) else None
-    plant_axis = 0 if plant.Ap.ndim == 3 else None
+    plant_axis = plants.batch_axis(plant)
     fn = functools.partial(_single, design_plant=design_plant, static=static,
                            steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
                            trajectories=trajectories, pstatic=pstatic, smooth=smooth, remat=remat)

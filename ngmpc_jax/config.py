@@ -12,7 +12,8 @@ A config file has the sections of the paper's Table 1
     [perturbations]    optional: one distribution per family of :mod:`ngmpc_jax.perturbations`
                        (a number, or {dist = "fixed" | "uniform" | "normal" | "lognormal" | "choice", ...}),
                        pwm_quantise, end_stops
-    [montecarlo]       optional: overshoot_limit_pct, chunk_size, envelope_scenarios, dtype
+    [montecarlo]       optional: overshoot_limit_pct, hunting_limit_mm, chunk_size, envelope_scenarios, dtype
+    [physics_plant]    optional: the physics model of the rig, simulated when plant.kind = "physics"
     [pi]               optional: kp, ki, anti_windup ("clamping" | "back-calculation"), kaw (the PI baseline)
     [pfc_o]            optional: clrt_s, coincidence (samples), observer_poles (n) (the PFC-O baseline)
     [tuning]           optional: what ``ngmpc tune`` and ``ngmpc grid`` tune, within which bounds,
@@ -211,7 +212,7 @@ class PhysicsPlantConfig:
     atmosphere_kPa: float = 101.325
     temperature_K: float = 293.15           # supply and chamber air at room temperature
     kappa: float = 1.2                      # polytropic exponent, between isothermal (1) and adiabatic (1.4)
-    conductance_dm3_s_bar: float = 0.2      # ISO 6358 sonic conductance C of each valve path
+    conductance_dm3_s_bar: float = 0.075    # ISO 6358 sonic conductance C of each valve path: full speed about 155 mm/s
     critical_ratio: float = 0.35            # ISO 6358 b of a small poppet solenoid valve
     valve_delay_ms: float = 1.0             # opening delay: shorter PWM pulses do not open the valve
     pwm_period_ms: float = 10.0             # one PWM period per control sample
@@ -228,6 +229,7 @@ class PhysicsPlantConfig:
 @dataclasses.dataclass(frozen=True)
 class MonteCarloConfig:
     overshoot_limit_pct: float = 10.0
+    hunting_limit_mm: float = 0.5   # peak-to-peak of y over the last second above this: hunting
     chunk_size: int = 16384
     envelope_scenarios: int = 256
     dtype: str = "float32"
@@ -667,7 +669,10 @@ def _parse_montecarlo(raw: dict) -> MonteCarloConfig:
     _check(env >= 0, "montecarlo.envelope_scenarios", ">= 0", env)
     dtype = s.get("dtype", d.dtype)
     _check(dtype in ("float32", "float64"), "montecarlo.dtype", "'float32' or 'float64'", dtype)
-    return MonteCarloConfig(overshoot_limit_pct=lim, chunk_size=chunk, envelope_scenarios=env, dtype=dtype)
+    hunt = _number("montecarlo.hunting_limit_mm", s.get("hunting_limit_mm", d.hunting_limit_mm))
+    _check(hunt > 0, "montecarlo.hunting_limit_mm", "> 0 mm", hunt)
+    return MonteCarloConfig(overshoot_limit_pct=lim, hunting_limit_mm=hunt, chunk_size=chunk, envelope_scenarios=env,
+                            dtype=dtype)
 
 
 def _bounds(field: str, v: Any) -> tuple[float, float]:

@@ -18,6 +18,7 @@ from .config import Config, ConfigError
 from .design import make_design, params_from_config, static_from_config
 from .metrics import METRIC_NAMES
 from .model import plant_from_config
+from .scenarios import simulated_plant
 from .nonlinear_gain import k_nl_max
 from .closed_loop import rollout
 from .stability import closed_loop_matrix, knl_stability_bound, perturbed_loop_stable, spectral_radius
@@ -114,15 +115,17 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         if not (0.0 < x <= cfg.plant.stroke_mm) or not math.isfinite(x):
             raise ConfigError(f"--distance must be in (0, {cfg.plant.stroke_mm:g}] mm (the stroke), got {x:g}")
     if engine == "realtime":
+        if cfg.plant.kind == "physics":
+            raise ConfigError("--engine realtime simulates the identified model only; plant.kind is 'physics'")
         if controller in ("pi", "pfc-o", "mpc"):
             raise ConfigError(f"--engine realtime runs NG-CMPC and CMPC only, not {controller}")
         return _simulate_realtime(cfg, controller, dist, trajectories)
-    plant = plant_from_config(cfg.plant)
     if controller in ("pi", "pfc-o"):
         res = _baseline(cfg, controller, dist, trajectories)
     else:
         res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
-                      plant, static=static_from_config(cfg, controller=controller), steps=cfg.steps, Ts=cfg.plant.Ts,
+                      simulated_plant(cfg), plant_from_config(cfg.plant),
+                      static=static_from_config(cfg, controller=controller), steps=cfg.steps, Ts=cfg.plant.Ts,
                       band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
                       trajectories=trajectories)
     results = []
@@ -141,8 +144,8 @@ def _baseline(cfg: Config, controller: str, dist: list, trajectories: bool):
     from .baselines import baseline_rollout, pfc_params_from_config, pi_params_from_config
 
     params = pi_params_from_config(cfg) if controller == "pi" else pfc_params_from_config(cfg)
-    return baseline_rollout(controller, params, jnp.asarray(dist, jnp.float64), plant_from_config(cfg.plant),
-                            steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min,
+    return baseline_rollout(controller, params, jnp.asarray(dist, jnp.float64), simulated_plant(cfg),
+                            plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min,
                             u_max=cfg.mpc.u_max, coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
                             dtype=cfg.experiment.dtype, trajectories=trajectories)
 

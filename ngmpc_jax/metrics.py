@@ -11,9 +11,11 @@ Definitions (exact, used everywhere a number is reported):
   outside at the last sample;
 * overshoot ``OS = max(0, (max_k y - r) / r) * 100`` in %;
 * steady-state error ``e_ss``: mean of ``|y - r|`` over the last 1 s (mm);
-* ``max_abs_u_pwm``: ``max_k |u(k)|``.
+* ``max_abs_u_pwm``: ``max_k |u(k)|``;
+* ``peak_to_peak_mm``: ``max - min`` of ``y`` over the last 1 s (the same window as ``e_ss``):
+  a limit cycle (stick-slip hunting around the target) shows here while ``e_ss`` may be small.
 
-All five stream: :func:`metrics_init` / :func:`metrics_update` keep a small
+All six stream: :func:`metrics_init` / :func:`metrics_update` keep a small
 carry (no ``(T,)`` arrays) and :func:`metrics_finalize` turns it into
 :class:`StepMetrics`. :func:`step_metrics_np` computes the same numbers from
 stored trajectories with NumPy, independently.
@@ -50,7 +52,8 @@ __all__ = [
     "METRIC_NAMES",
 ]
 
-METRIC_NAMES = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm")
+METRIC_NAMES = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm",
+                "peak_to_peak_mm")
 
 _SOFT_TAU_PCT = 0.5     # temperature of the smooth max / softplus, in % overshoot
 _SOFT_BAND_W = 0.002    # width of the band sigmoid, as a fraction of r
@@ -63,6 +66,7 @@ class StepMetrics(NamedTuple):
     overshoot_pct: object
     steady_state_error_mm: object
     max_abs_u_pwm: object
+    peak_to_peak_mm: object
 
 
 class SmoothMetrics(NamedTuple):
@@ -82,6 +86,8 @@ class MetricsCarry(NamedTuple):
     y_max: object
     ess_sum: object
     u_absmax: object
+    ss_max: object       # max and min of y over the steady-state window
+    ss_min: object
     itae: object
     lse_max: object      # streaming log-sum-exp: running max and scaled sum
     lse_sum: object
@@ -94,7 +100,7 @@ def metrics_init(dtype) -> MetricsCarry:
     z = jnp.zeros((), dtype)
     i = jnp.zeros((), jnp.int32)
     return MetricsCarry(k=i, y_prev=z, t10=z - 1, t90=z - 1, last_outside=i - 1,
-                        y_max=z - jnp.inf, ess_sum=z, u_absmax=z, itae=z,
+                        y_max=z - jnp.inf, ess_sum=z, u_absmax=z, ss_max=z - jnp.inf, ss_min=z + jnp.inf, itae=z,
                         lse_max=z - jnp.inf, lse_sum=z, soft_settle=z, effort=z, chatter=z)
 
 
@@ -129,6 +135,8 @@ def metrics_update(c: MetricsCarry, y, u, du, r, *, Ts: float, band: float,
         y_max=jnp.maximum(c.y_max, y),
         ess_sum=c.ess_sum + jnp.where(in_ss, jnp.abs(err), 0.0),
         u_absmax=jnp.maximum(c.u_absmax, jnp.abs(u)),
+        ss_max=jnp.where(in_ss, jnp.maximum(c.ss_max, y), c.ss_max),
+        ss_min=jnp.where(in_ss, jnp.minimum(c.ss_min, y), c.ss_min),
     )
     if not smooth:
         return c._replace(**exact)
@@ -157,7 +165,7 @@ def metrics_finalize(c: MetricsCarry, r, *, Ts: float, steps: int, ss_samples: i
     tau = _SOFT_TAU_PCT
     smooth_max_pct = tau * (c.lse_max + jnp.log(c.lse_sum))
     soft_os = tau * jax.nn.softplus(smooth_max_pct / tau)
-    exact = StepMetrics(rise, settle, overshoot, ess, c.u_absmax)
+    exact = StepMetrics(rise, settle, overshoot, ess, c.u_absmax, c.ss_max - c.ss_min)
     smooth = SmoothMetrics(c.itae, soft_os, c.soft_settle, c.effort / steps, c.chatter / steps)
     return exact, smooth
 
@@ -200,4 +208,5 @@ def step_metrics_np(y, u, r: float, Ts: float, band: float = 0.02,
         "overshoot_pct": max(0.0, (float(y.max()) - r) / r) * 100.0,
         "steady_state_error_mm": float(np.mean(np.abs(y[-n_ss:] - r))),
         "max_abs_u_pwm": float(np.max(np.abs(u))),
+        "peak_to_peak_mm": float(np.ptp(y[-n_ss:])),
     }

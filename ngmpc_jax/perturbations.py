@@ -52,6 +52,7 @@ __all__ = [
     "perturbed_init",
     "perturbed_measure",
     "perturbed_step",
+    "command_path",
     "displace_poles",
     "gaussian_noise",
     "encoder_inverse",
@@ -190,11 +191,10 @@ def _drive(pert: Perturbation, ps: PerturbationStatic, u):
     return u, stuck
 
 
-def perturbed_step(plant: Plant, pert: Perturbation, ps: PerturbationStatic, s: PerturbedState, u):
-    """Advance the perturbed plant one sample with controller command ``u``."""
+def command_path(pert: Perturbation, ps: PerturbationStatic, line: tuple, u):
+    """Steps 1-2 (PWM quantisation, transport delay): ``(command reaching the valves, new delay line)``."""
     if ps.pwm_quantise:
         u = jnp.round(u)
-    line = s.delay_line
     if ps.max_delay:
         hist = (u,) + line  # hist[j] = u(k - j)
         applied = hist[0]
@@ -202,6 +202,12 @@ def perturbed_step(plant: Plant, pert: Perturbation, ps: PerturbationStatic, s: 
             applied = jnp.where(pert.delay == j, hist[j], applied)
         line = hist[:-1]
         u = applied
+    return u, line
+
+
+def perturbed_step(plant: Plant, pert: Perturbation, ps: PerturbationStatic, s: PerturbedState, u):
+    """Advance the perturbed plant one sample with controller command ``u``."""
+    u, line = command_path(pert, ps, s.delay_line, u)
     drive, stuck = _drive(pert, ps, u)
     base = s.plant
     nxt = companion_step(plant, base, drive) if ps.companion else plant_step(plant, base, drive)

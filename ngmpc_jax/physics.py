@@ -284,9 +284,9 @@ def _substep(pp: PhysicsPlant, s: PhysicsState, d1, d2) -> PhysicsState:
 def physics_step(pp: PhysicsPlant, s: PhysicsState, u) -> PhysicsState:
     """Advance one sample of ``Ts`` with the valve command ``u`` (PWM counts) held."""
     d1, d2 = effective_duty(u, pp.duty_dead)
-    for _ in range(pp.substeps):  # unrolled: a handful of fused elementwise loops
-        s = _substep(pp, s, d1, d2)
-    return s
+    # A loop, not unrolled: one sub-step's graph, whatever ``substeps`` is (compile time and the
+    # size of the tuner's differentiated program stay those of one sub-step).
+    return jax.lax.fori_loop(0, pp.substeps, lambda _, st: _substep(pp, st, d1, d2), s)
 
 
 def mechanical_energy(pp: PhysicsPlant, s: PhysicsState):

@@ -15,7 +15,11 @@ import numpy as np
 
 from .config import PERTURBATION_FAMILIES, Config, Distribution
 
-__all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "perturbation_arrays", "linear_plants", "draw"]
+__all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "perturbation_arrays", "linear_plants", "draw",
+           "simulated_plant", "PHYSICS_NOMINAL"]
+
+# Nominal values of the physics plant's perturbation families.
+PHYSICS_NOMINAL = {"payload_kg": 0.0, "supply_scale": 1.0, "friction_scale": 1.0, "conductance_scale": 1.0}
 
 
 @dataclasses.dataclass
@@ -142,3 +146,32 @@ def linear_plants(cfg: Config, scen: ScenarioSet):
     Cp = scen.Cp if scen.Cp is not None else np.reshape(np.asarray(cfg.plant.Cp, np.float64), (1, -1))
     return Ap, Bp, Cp, gain, v["delay"].astype(int)
 
+
+
+def simulated_plant(cfg: Config, scen: ScenarioSet | None = None, n_dist: int = 1, *, friction: str | None = None):
+    """The plant the rollout simulates for ``scen`` (each scenario repeated ``n_dist`` times,
+    scenario-major), or the nominal plant for ``scen = None``.
+
+    ``plant.kind = "arx"``: the identified model, one per scenario where poles move
+    (:class:`~ngmpc_jax.model.Plant`); ``"physics"``: a :class:`~ngmpc_jax.physics.PhysicsPlant`
+    with the scenario's payload, supply, friction and conductance (``friction`` overrides
+    ``physics_plant.friction``, e.g. ``"smooth"`` for gradients).
+    """
+    import jax.numpy as jnp
+
+    from .model import Plant, plant_from_config
+
+    if cfg.plant.kind == "physics":
+        from .physics import physics_plant
+
+        if scen is None:
+            vals = dict(PHYSICS_NOMINAL)
+        else:
+            vals = {k: jnp.asarray(np.repeat(scen.values[k], n_dist)) for k in PHYSICS_NOMINAL}
+        return physics_plant(cfg.physics_plant, stroke_mm=cfg.plant.stroke_mm,
+                             supply_pressure_MPa=cfg.plant.supply_pressure_MPa, Ts=cfg.plant.Ts,
+                             friction=friction, **vals)
+    if scen is None or scen.Ap is None:
+        return plant_from_config(cfg.plant)
+    rep = lambda x: jnp.asarray(np.repeat(x, n_dist, axis=0))  # noqa: E731
+    return Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))

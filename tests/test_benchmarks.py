@@ -137,6 +137,7 @@ def test_report_page_from_results(tmp_path):
                       "reverse_over_loss": 3.5, "forward_over_loss": 7.5, "central_differences_over_loss": 16, "command": "c"},
          "montecarlo_1": {"scenario_steps_per_s": 3e7, "command": "c", "devices": 1},
          "montecarlo_all": {"scenario_steps_per_s": 5e7, "command": "c", "devices": 2},
+         "montecarlo_physics": {"scenario_steps_per_s": 9e5, "command": "c", "devices": 2},
          "realtime": {"p50_us": 20.0, "p99_us": 90.0, "n_constrained": 3, "qp_fraction": 0.2, "command": "c"},
          "export": {"cases": {"a": {"c_ns_per_step": 30.0, "c_p50_ns": 40.0, "c_p99_ns": 900.0, "verify_s": 0.03}},
                     "command": "c"},
@@ -146,6 +147,7 @@ def test_report_page_from_results(tmp_path):
     t = {name: (v, ok) for name, v, _, ok in report.targets(r)}
     assert t["rollout / NumPy + piqp loop, per scenario-step"] == (1e4, True)
     assert t["rollout n_c 3 / rollout n_c 1"] == (0.2, False)
+    assert t["Monte Carlo with the physics plant (scenario-steps/s)"] == (9e5, False)
     page = tmp_path / "performance.md"
     report.write_page(r, page, tmp_path / "p.png")
     text = page.read_text()

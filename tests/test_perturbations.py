@@ -166,7 +166,7 @@ def test_montecarlo_same_seed_same_summary_on_1_and_2_devices(tmp_path):
     # the outputs the issue names
     assert {"summary.json", "scenarios.csv", "histograms.png", "envelope.png", "failures.png"} <= {p.name for p in out1.iterdir()}
     assert s1["n_scenarios"] == 150 and s1["seed"] == 5
-    assert set(s1["failures"]) == {"unstable", "not_settled", "non_finite", "overshoot", "constraint_violated"}
+    assert set(s1["failures"]) == {"unstable", "not_settled", "non_finite", "overshoot", "constraint_violated", "hunting"}
     for m in ["rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm"]:
         assert {"p5", "p50", "p95", "mean", "max"} <= set(s1["metrics"][m])
     rows = (out1 / "scenarios.csv").read_text().splitlines()

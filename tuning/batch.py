@@ -30,7 +30,8 @@ import numpy as np
 from ngmpc_jax.config import Config
 from ngmpc_jax.model import Plant, plant_from_config
 from ngmpc_jax.perturbations import Perturbation, PerturbationStatic
-from ngmpc_jax.scenarios import ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static
+from ngmpc_jax.scenarios import (PHYSICS_NOMINAL, ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static,
+                                 simulated_plant)
 
 __all__ = ["TuningBatch", "make_batch", "differentiable_scenarios"]
 
@@ -40,7 +41,7 @@ class TuningBatch:
     """Arrays of one batch (leading axis ``B``) and the static switches that go with them."""
 
     distances_mm: jax.Array          # (B,)
-    plant: Plant                     # batched (B, n, n) ... or the nominal plant
+    plant: object                    # Plant, batched (B, n, n) or nominal; or a PhysicsPlant with (B,) leaves
     design_plant: Plant              # the nominal model the controller is designed on
     perturbation: Perturbation       # each leaf (B,)
     pstatic: PerturbationStatic
@@ -68,7 +69,7 @@ def differentiable_scenarios(scen: ScenarioSet) -> ScenarioSet:
 
 def _with_nominal(cfg: Config, scen: ScenarioSet) -> ScenarioSet:
     """Prepend the nominal plant (no perturbation, no noise) as scenario 0."""
-    nominal = {"gain": 1.0, "gain_extend": 1.0, "gain_retract": 1.0, "pole_shift": 0.0}
+    nominal = {"gain": 1.0, "gain_extend": 1.0, "gain_retract": 1.0, "pole_shift": 0.0, **PHYSICS_NOMINAL}
     v = {k: np.concatenate([[nominal.get(k, 0.0)], x]) for k, x in scen.values.items()}
     max_pole = float(np.max(np.abs(np.linalg.eigvals(np.asarray(cfg.plant.Ap)))))
     out = ScenarioSet(scen.seed, scen.n + 1, v, np.concatenate([[max_pole], scen.plant_max_pole]))
@@ -94,9 +95,6 @@ def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = 
     nd = dist.size
     pert = jax.tree.map(lambda x: jnp.repeat(x, nd, axis=0), perturbation_arrays(scen, 0))
     nominal = plant_from_config(cfg.plant)
-    if scen.Ap is None:
-        plant = nominal
-    else:
-        rep = lambda x: jnp.asarray(np.repeat(x, nd, axis=0))  # noqa: E731
-        plant = Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))
+    # The physics plant's exact stick/slip makes the loss discontinuous in the gains: tune on its smooth variant.
+    plant = simulated_plant(cfg, scen, nd, friction="smooth" if differentiable else None)
     return TuningBatch(jnp.asarray(np.tile(dist, scen.n)), plant, nominal, pert, pstatic, n_plants, nd)

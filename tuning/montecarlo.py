@@ -5,7 +5,9 @@ Each scenario is one draw of :mod:`tuning.scenarios` run at every distance of
 ``unstable`` (the linearised loop with that plant's gain, poles and delay fails
 the Jury test), ``non_finite``, ``not_settled`` (still outside the settling band
 at the end), ``overshoot`` (above ``montecarlo.overshoot_limit_pct``) or
-``constraint_violated`` (``|u| > u_max``). A scenario can have several reasons.
+``constraint_violated`` (``|u| > u_max``) or ``hunting`` (a limit cycle: the rod's
+peak-to-peak over the last second above ``montecarlo.hunting_limit_mm``). A scenario can
+have several reasons.
 Metrics percentiles are over all (scenario, distance) pairs with finite values.
 
 Chunks of ``montecarlo.chunk_size`` scenarios keep memory bounded; each chunk's
@@ -30,11 +32,11 @@ from ngmpc_jax.model import Plant, plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
 from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
-                                 perturbation_static)
+                                 perturbation_static, simulated_plant)
 
 __all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS"]
 
-FAILURE_REASONS = ("unstable", "not_settled", "non_finite", "overshoot", "constraint_violated")
+FAILURE_REASONS = ("unstable", "not_settled", "non_finite", "overshoot", "constraint_violated", "hunting")
 
 
 @dataclasses.dataclass
@@ -49,11 +51,8 @@ class MonteCarloResult:
     steps: int
 
 
-def _chunk_plant(cfg: Config, scen: ScenarioSet, n_dist: int) -> Plant:
-    if scen.Ap is None:
-        return plant_from_config(cfg.plant)
-    rep = lambda x: jnp.asarray(np.repeat(x, n_dist, axis=0))  # noqa: E731
-    return Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))
+def _chunk_plant(cfg: Config, scen: ScenarioSet, n_dist: int):
+    return simulated_plant(cfg, scen, n_dist)
 
 
 def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False, controller="ng-cmpc"):
@@ -78,8 +77,9 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
 
     ``controller`` ``"pi"`` or ``"pfc-o"`` runs a baseline of :mod:`ngmpc_jax.baselines` (``params``
     its PIParams or PFCParams); the linear ``unstable`` check (a Jury test of the NG-CMPC
-    loop) does not apply to them and is reported false: an unstable baseline shows up as
-    ``not_settled`` or ``non_finite``.
+    loop) does not apply to them, nor to the physics plant (``plant.kind = "physics"``), and
+    is reported false there: an unstable loop shows up as ``not_settled``, ``hunting`` or
+    ``non_finite``.
     """
     from tqdm.auto import tqdm
 
@@ -98,7 +98,7 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
                 metrics[name][start:stop] = np.asarray(getattr(res.metrics, name), np.float64).reshape(-1, n_dist)
             bar.update(stop - start)
 
-    if controller in BASELINES:
+    if controller in BASELINES or cfg.plant.kind == "physics":
         stable = np.ones(n, bool)
     else:
         design = make_design(plant_from_config(cfg.plant), params, static_from_config(cfg))
@@ -111,6 +111,7 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
         "non_finite": ~finite,
         "overshoot": (metrics["overshoot_pct"] > cfg.montecarlo.overshoot_limit_pct).any(axis=1),
         "constraint_violated": (metrics["max_abs_u_pwm"] > max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)) + 1e-6).any(axis=1),
+        "hunting": (metrics["peak_to_peak_mm"] > cfg.montecarlo.hunting_limit_mm).any(axis=1),
     }
 
     envelope = {}

@@ -90,7 +90,7 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
         L += ["", f"## Held-out Monte Carlo: {mb['n_scenarios']} perturbed plants (seed {mb['seed']}, never seen by "
               "the tuner) x every distance, real quantisers", "",
               f"Failure rate: start {100 * mb['failure_rate']:.2f} %, tuned {100 * ma['failure_rate']:.2f} % "
-              f"(start {mb['failures']}, tuned {ma['failures']}).", "",
+              f"(start {mb['failures']}, tuned {ma['failures']}).", "", _hunting_line(out.tuned_config, mb, ma), "",
               "| metric | | p5 | p50 | p95 | max |", "|---|---|---|---|---|---|"]
         for name in METRIC_NAMES:
             for tag, m in (("start", mb), ("tuned", ma)):
@@ -135,6 +135,21 @@ def tune_summary(out: TuneOutcome) -> dict:
     if out.before is not None:
         d["holdout"] = {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}
     return d
+
+
+def _hunting_line(cfg, mb: dict, ma: dict) -> str:
+    """Whether the gains hunt: a limit cycle of more than ``montecarlo.hunting_limit_mm`` peak to peak."""
+    n = mb["n_scenarios"]
+    hb, ha = mb["failures"].get("hunting", 0), ma["failures"].get("hunting", 0)
+    lim = cfg.montecarlo.hunting_limit_mm
+    pb, pa = mb["metrics"]["peak_to_peak_mm"]["p50"], ma["metrics"]["peak_to_peak_mm"]["p50"]
+    verdict = "The tuned gains **hunt**" if ha else "The tuned gains do not hunt"
+    line = (f"{verdict}: a limit cycle (peak to peak over the last second above {lim:g} mm) on {ha} of {n} held-out "
+            f"plants (start: {hb} of {n}); median peak to peak {_fmt(pb)} mm at the start, {_fmt(pa)} mm tuned.")
+    if cfg.plant.kind == "physics":
+        line += (" The plant is the physics model: the tuner's batch ran its smooth (tanh) friction, which cannot "
+                 "stick, while this Monte Carlo runs the exact stick/slip friction.")
+    return line
 
 
 def write_tune_outputs(folder, out: TuneOutcome, cfg, version: str) -> None:

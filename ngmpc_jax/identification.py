@@ -1,0 +1,161 @@
+"""The paper's identification procedure (section 3), run on the physics plant.
+
+1. Excite the plant open loop for ``samples`` (2000) samples of ``Ts`` (10 ms) with a
+   continuous step signal: steps of random amplitude and length, whose sign is chosen when
+   each step starts so that the rod stays inside the stroke (extend below ``low_mm``,
+   retract above ``high_mm``, either way in between), with rests (``u = 0``) among them.
+2. Fit an ARX model by linear least squares::
+
+       y(k) + a1 y(k-1) + ... + a_na y(k-na) = b1 u(k-nk) + ... + b_nb u(k-nk-nb+1)
+
+   (``na = 3``; the paper's eq. (1) is ``nb = 1``, ``nk = 3``), and write it in the
+   controllable companion form of eq. (1): ``Ap`` with last row ``[-a3, -a2, -a1]``,
+   ``Bp = e3``, ``Cp`` the numerator ``c0 + c1 z + c2 z^2`` as ``[c0, c1, c2]``.
+3. Report the fit as MATLAB's ``compare`` does: the model *simulated* from rest (not its
+   one-step prediction) against the measured output,
+   ``fit = 100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` (NRMSE, in %).
+"""
+
+from __future__ import annotations
+
+from . import _x64  # noqa: F401  (float64 on)
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .physics import PhysicsPlant, physics_init, physics_output, physics_step
+
+__all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "nrmse_fit", "Identified", "identify"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Excitation:
+    samples: int = 2000
+    seed: int = 0
+    amplitude: tuple[float, float] = (70.0, 255.0)   # PWM counts
+    length_s: tuple[float, float] = (0.15, 0.6)
+    rest_probability: float = 0.2
+    low_mm: float = 50.0
+    high_mm: float = 150.0
+
+
+def excite(pp: PhysicsPlant, ex: Excitation = Excitation()):
+    """``(u, y)``, each ``(samples,)``: the step signal and the rod position (mm) it produced.
+
+    ``y[k]`` is measured at sample ``k``, before ``u[k]`` is applied (``y[0]`` at rest).
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([ex.seed, 9]))
+    n = ex.samples
+    amp = jnp.asarray(rng.uniform(*ex.amplitude, n))
+    length = jnp.asarray(np.maximum(1, np.round(rng.uniform(*ex.length_s, n) / pp.Ts)).astype(np.int32))
+    coin = jnp.asarray(rng.uniform(size=n))
+    rest = jnp.asarray(rng.uniform(size=n) < ex.rest_probability)
+
+    u, y = _excite_scan(pp, amp, length, coin, rest, float(ex.low_mm), float(ex.high_mm))
+    return np.asarray(u, np.float64), np.asarray(y, np.float64)
+
+
+@functools.partial(jax.jit, static_argnames=("low_mm", "high_mm"))
+def _excite_scan(pp: PhysicsPlant, amp, length, coin, rest, low_mm: float, high_mm: float):
+    def body(carry, k):
+        s, u, left = carry
+        y = physics_output(s)
+        new = left <= 0
+        sign = jnp.where(y < low_mm, 1.0, jnp.where(y > high_mm, -1.0, jnp.where(coin[k] < 0.5, 1.0, -1.0)))
+        u = jnp.where(new, jnp.where(rest[k], 0.0, sign * amp[k]), u)
+        left = jnp.where(new, length[k], left) - 1
+        return (physics_step(pp, s, u), u, left), (u, y)
+
+    init = (physics_init(pp), jnp.zeros(()), jnp.zeros((), jnp.int32))
+    return jax.lax.scan(body, init, jnp.arange(amp.shape[0]))[1]
+
+
+def fit_arx(u, y, na: int = 3, nb: int = 1, nk: int = 3):
+    """Least-squares ARX coefficients ``(a (na,), b (nb,))`` (module docstring)."""
+    u = np.asarray(u, np.float64)
+    y = np.asarray(y, np.float64)
+    k0 = max(na, nk + nb - 1)
+    rows = [-y[k0 - i: len(y) - i] for i in range(1, na + 1)]
+    rows += [u[k0 - nk - j: len(u) - nk - j] for j in range(nb)]
+    Phi = np.stack(rows, axis=1)
+    theta, *_ = np.linalg.lstsq(Phi, y[k0:], rcond=None)
+    return theta[:na], theta[na:]
+
+
+def arx_companion(a, b, nk: int = 3):
+    """``(Ap, Bp, Cp)`` of eq. (1) for the ARX model ``(a, b, nk)`` with ``na = 3``."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    n = a.size
+    if nk < 1 or nk + b.size - 1 > n:
+        raise ValueError(f"need 1 <= nk and nk + nb - 1 <= na ({n}), got nk={nk}, nb={b.size}")
+    Ap = np.eye(n, k=1)
+    Ap[-1] = -a[::-1]
+    Bp = np.zeros(n)
+    Bp[-1] = 1.0
+    # b_j u(k - nk - j + 1) <-> b_j z^(n - nk - j + 1) / a(z): coefficient of z^i is Cp[i]
+    Cp = np.zeros(n)
+    for j, bj in enumerate(b):
+        Cp[n - nk - j] = bj
+    return Ap, Bp, Cp
+
+
+def simulate_arx(a, b, nk: int, u):
+    """The ARX model simulated from rest (zero initial conditions) under ``u``."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    u = np.asarray(u, np.float64)
+    y = np.zeros_like(u)
+    for k in range(len(u)):
+        acc = 0.0
+        for i in range(1, a.size + 1):
+            if k - i >= 0:
+                acc -= a[i - 1] * y[k - i]
+        for j in range(b.size):
+            if k - nk - j >= 0:
+                acc += b[j] * u[k - nk - j]
+        y[k] = acc
+    return y
+
+
+def nrmse_fit(y, y_sim) -> float:
+    """MATLAB ``compare``'s fit in %: ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)``."""
+    y = np.asarray(y, np.float64)
+    return float(100.0 * (1.0 - np.linalg.norm(y - y_sim) / np.linalg.norm(y - y.mean())))
+
+
+@dataclasses.dataclass
+class Identified:
+    Ap: np.ndarray
+    Bp: np.ndarray
+    Cp: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    nk: int
+    fit_pct: float
+    poles: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    y_sim: np.ndarray
+
+    def summary(self) -> dict:
+        poles = sorted(np.linalg.eigvals(self.Ap), key=lambda p: (abs(p), p.imag))
+        return {"fit_pct": self.fit_pct, "a": self.a.tolist(), "b": self.b.tolist(), "na": int(self.a.size),
+                "nb": int(self.b.size), "nk": int(self.nk),
+                "poles": [float(p.real) if abs(p.imag) < 1e-12 else [float(p.real), float(p.imag)] for p in poles],
+                "dominant_pole": float(max(abs(p) for p in poles)), "Ap": self.Ap.tolist(), "Bp": self.Bp.tolist(),
+                "Cp": self.Cp.tolist(), "samples": int(self.u.size)}
+
+
+def identify(pp: PhysicsPlant, ex: Excitation = Excitation(), nb: int = 1, nk: int = 3) -> Identified:
+    """Excite, fit ARX(3), realise as eq. (1) and score it (module docstring)."""
+    u, y = excite(pp, ex)
+    # Regress the output on the input that reached the valves before it: y[k] follows u[k-1], ...
+    a, b = fit_arx(u, y, 3, nb, nk)
+    y_sim = simulate_arx(a, b, nk, u)
+    Ap, Bp, Cp = arx_companion(a, b, nk)
+    return Identified(Ap, Bp, Cp, a, b, nk, nrmse_fit(y, y_sim), np.linalg.eigvals(Ap), u, y, y_sim)
