@@ -464,7 +464,8 @@ def _cmd_identify(args, cfg) -> None:
     except ConfigError as exc:
         raise ConfigError(f"the identified model is not usable: {exc}") from None
     header = (f"# ARX(3) identified by `ngmpc identify {cfg.source}` (seed {args.seed}, {args.samples} samples):\n"
-              f"# fit {idf.fit_pct:.2f} % (NRMSE of the simulated model), dominant pole {summary['dominant_pole']:.5f}.\n"
+              f"# fit {idf.fit_pct:.2f} % (NRMSE of the simulated model, initial state estimated; from rest "
+              f"{idf.fit_pct_zero_ic:.2f} %), dominant pole {summary['dominant_pole']:.5f}.\n"
               "# [plant] is the identified model (the controller's design model); plant.kind = 'physics' simulates\n"
               "# the physics plant of [physics_plant] in closed loop.\n")
     with atomic_dir(args.out) as tmp:
@@ -476,7 +477,8 @@ def _cmd_identify(args, cfg) -> None:
         plot_identification(tmp / "identification.png", cfg.plant.Ts, idf.u, idf.y, idf.y_sim,
                             f"ARX(3) identified on the physics plant: fit {idf.fit_pct:.1f} %")
     poles = ", ".join(f"{p:.4f}" if isinstance(p, float) else f"{p[0]:.4f}{p[1]:+.4f}j" for p in summary["poles"])
-    print(f"identified ARX(3) (nb={args.nb}, nk={args.nk}) on {args.samples} samples: fit {idf.fit_pct:.2f} %, "
+    print(f"identified ARX(3) (nb={args.nb}, nk={args.nk}) on {args.samples} samples: fit {idf.fit_pct:.2f} % "
+          f"(from rest {idf.fit_pct_zero_ic:.2f} %), "
           f"poles {poles}; wrote {args.out}/identified.toml, identification.json, identification.csv, "
           "identification.png")
 

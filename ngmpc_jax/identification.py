@@ -11,9 +11,10 @@
    (``na = 3``; the paper's eq. (1) is ``nb = 1``, ``nk = 3``), and write it in the
    controllable companion form of eq. (1): ``Ap`` with last row ``[-a3, -a2, -a1]``,
    ``Bp = e3``, ``Cp`` the numerator ``c0 + c1 z + c2 z^2`` as ``[c0, c1, c2]``.
-3. Report the fit as MATLAB's ``compare`` does: the model *simulated* from rest (not its
-   one-step prediction) against the measured output,
-   ``fit = 100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` (NRMSE, in %).
+3. Report the fit as MATLAB's ``compare`` does: the model *simulated* (not its one-step
+   prediction) against the measured output, ``fit = 100 (1 - ||y - y_sim|| / ||y - mean(y)||)``
+   (NRMSE, in %), with the initial state estimated to fit best (``compare``'s default,
+   ``InitialCondition = 'e'``); the fit from a zero initial state (``'z'``) is reported too.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ import numpy as np
 
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
-__all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "nrmse_fit", "Identified", "identify"]
+__all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "estimated_initial_response",
+           "nrmse_fit", "Identified", "identify"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +124,20 @@ def simulate_arx(a, b, nk: int, u):
     return y
 
 
+def estimated_initial_response(Ap, Cp, y, y_zero):
+    """The simulation ``y_zero`` (from rest) plus the free response ``Cp Ap^k x0`` of the initial
+    state ``x0`` that fits ``y`` best in least squares (``compare``'s ``InitialCondition = 'e'``)."""
+    Ap = np.asarray(Ap, np.float64)
+    Cp = np.asarray(Cp, np.float64).reshape(-1)
+    O = np.empty((len(y), Ap.shape[0]))
+    row = Cp.copy()
+    for k in range(len(y)):
+        O[k] = row
+        row = row @ Ap
+    x0, *_ = np.linalg.lstsq(O, np.asarray(y, np.float64) - y_zero, rcond=None)
+    return y_zero + O @ x0
+
+
 def nrmse_fit(y, y_sim) -> float:
     """MATLAB ``compare``'s fit in %: ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)``."""
     y = np.asarray(y, np.float64)
@@ -136,7 +152,8 @@ class Identified:
     a: np.ndarray
     b: np.ndarray
     nk: int
-    fit_pct: float
+    fit_pct: float           # estimated initial state (compare's default)
+    fit_pct_zero_ic: float   # from rest
     poles: np.ndarray
     u: np.ndarray
     y: np.ndarray
@@ -144,7 +161,7 @@ class Identified:
 
     def summary(self) -> dict:
         poles = sorted(np.linalg.eigvals(self.Ap), key=lambda p: (abs(p), p.imag))
-        return {"fit_pct": self.fit_pct, "a": self.a.tolist(), "b": self.b.tolist(), "na": int(self.a.size),
+        return {"fit_pct": self.fit_pct, "fit_pct_zero_initial_state": self.fit_pct_zero_ic, "a": self.a.tolist(), "b": self.b.tolist(), "na": int(self.a.size),
                 "nb": int(self.b.size), "nk": int(self.nk),
                 "poles": [float(p.real) if abs(p.imag) < 1e-12 else [float(p.real), float(p.imag)] for p in poles],
                 "dominant_pole": float(max(abs(p) for p in poles)), "Ap": self.Ap.tolist(), "Bp": self.Bp.tolist(),
@@ -154,8 +171,14 @@ class Identified:
 def identify(pp: PhysicsPlant, ex: Excitation = Excitation(), nb: int = 1, nk: int = 3) -> Identified:
     """Excite, fit ARX(3), realise as eq. (1) and score it (module docstring)."""
     u, y = excite(pp, ex)
-    # Regress the output on the input that reached the valves before it: y[k] follows u[k-1], ...
+    if not np.all(np.isfinite(y)):
+        from .config import ConfigError
+
+        raise ConfigError("physics_plant: the simulation went non-finite during the excitation; the sub-step is too "
+                          f"long for these parameters (raise physics_plant.substeps, now {pp.substeps})")
     a, b = fit_arx(u, y, 3, nb, nk)
-    y_sim = simulate_arx(a, b, nk, u)
+    y_zero = simulate_arx(a, b, nk, u)
     Ap, Bp, Cp = arx_companion(a, b, nk)
-    return Identified(Ap, Bp, Cp, a, b, nk, nrmse_fit(y, y_sim), np.linalg.eigvals(Ap), u, y, y_sim)
+    y_sim = estimated_initial_response(Ap, Cp, y, y_zero)
+    return Identified(Ap, Bp, Cp, a, b, nk, nrmse_fit(y, y_sim), nrmse_fit(y, y_zero), np.linalg.eigvals(Ap), u, y,
+                      y_sim)

@@ -65,7 +65,7 @@ def test_simulate_json_with_trajectory(capsys):
     assert d["controller"] == "cmpc"
     (row,) = d["results"]
     assert set(row) == {"distance_mm", "rise_time_s", "settling_time_s", "overshoot_pct",
-                        "steady_state_error_mm", "max_abs_u_pwm", "y_mm", "u_pwm"}
+                        "steady_state_error_mm", "max_abs_u_pwm", "peak_to_peak_mm", "y_mm", "u_pwm"}
     assert len(row["y_mm"]) == len(row["u_pwm"]) == 2000
     assert row["distance_mm"] == 80.0 and row["max_abs_u_pwm"] <= 255.0
 

@@ -48,6 +48,23 @@ def test_least_squares_recovers_eq1_and_its_companion_form():
     np.testing.assert_allclose(_state_space_output(A3, B3, C3, u), simulate_arx(a3, b3, 1, u), atol=1e-8)
 
 
+def test_estimated_initial_state_is_compares_default():
+    from ngmpc_jax.identification import estimated_initial_response
+
+    Ap = np.array([[0, 1, 0], [0, 0, 1], [0.1284, -0.9976, 1.8690]])
+    Bp, Cp = np.array([0.0, 0.0, 1.0]), np.array([0.0016, 0.0, 0.0])
+    u = np.repeat(np.random.default_rng(5).uniform(-200, 200, 40), 20)
+    x0 = np.array([3000.0, 3010.0, 3020.0])  # the rod starts at 4.8 mm, moving
+    x, y = x0.copy(), []
+    for uk in u:
+        y.append(Cp @ x)
+        x = Ap @ x + Bp * uk
+    y = np.asarray(y)
+    y_zero = _state_space_output(Ap, Bp, Cp, u)
+    assert nrmse_fit(y, y_zero) < 90.0                       # from rest, the start is missed...
+    assert nrmse_fit(y, estimated_initial_response(Ap, Cp, y, y_zero)) == pytest.approx(100.0, abs=1e-6)  # ...not here
+
+
 def test_nrmse_fit_is_matlabs_formula():
     y = np.array([0.0, 1.0, 3.0, 2.0, 5.0])
     ys = np.array([0.5, 1.0, 2.0, 2.5, 4.0])
@@ -67,6 +84,7 @@ def test_identify_command_writes_a_usable_model(capsys, tmp_path):
     assert data.size == 600 and (out / "identification.png").stat().st_size > 1000
     # the reported fit is the NRMSE of the CSV's columns, and the written model is the one fitted
     assert summary["fit_pct"] == pytest.approx(nrmse_fit(data["y_mm"], data["y_sim_mm"]), rel=1e-9)
+    assert summary["fit_pct"] >= summary["fit_pct_zero_initial_state"]
     a, b = fit_arx(data["u_pwm"], data["y_mm"], 3, 1, 3)
     np.testing.assert_allclose(summary["a"], a, rtol=1e-9)
     cfg = load_config(out / "identified.toml")

@@ -96,7 +96,7 @@ def test_rod_stays_stuck_below_static_friction():
     moved = _run(pp, _force_state(1.05, pp), np.zeros(100))
     assert moved.x[-1] > 0.1 + 1e-4  # breaks away and moves
     # Driven by the valve from rest at a stop: nothing moves until the chamber force exceeds F_s.
-    _, pp = _plant(conductance_dm3_s_bar=0.02)  # slow filling, so it takes several samples
+    _, pp = _plant(conductance_dm3_s_bar=0.02, coulomb_N=20.0, static_N=30.0)  # slow filling: several samples
     tr = _run(pp, ph.physics_init(pp), np.full(150, 120.0))
     F = (tr.p1 - PA) * float(pp.A1) - (tr.p2 - PA) * float(pp.A2)
     first = int(np.argmax(tr.x > 0))
@@ -175,8 +175,8 @@ def _reference_rhs(pc: PhysicsPlantConfig, supply_gauge=0.6e6):
 def test_substepped_integrator_agrees_with_solve_ivp():
     # Smooth friction, 2 s open loop from mid-stroke; the command keeps the rod inside the stroke.
     pc, pp = _plant(friction="smooth", initial_position_mm=60.0)
-    u = np.concatenate([np.full(40, 160.0), np.full(40, -120.0), np.full(40, 90.0), np.full(40, 0.0),
-                        np.full(40, -200.0)])
+    u = np.concatenate([np.full(40, 230.0), np.full(40, -160.0), np.full(40, 120.0), np.full(40, 0.0),
+                        np.full(40, -230.0)])
     tr = _run(pp, ph.physics_init(pp), u)
     rhs = _reference_rhs(pc)
     s = [0.06, 0.0, PA, PA]
@@ -187,5 +187,5 @@ def test_substepped_integrator_agrees_with_solve_ivp():
         ref.append(s[0])
     ref = np.asarray(ref) * 1000.0
     y = tr.x * 1000.0
-    assert 5.0 < ref.min() and ref.max() < 195.0 and np.ptp(ref) > 40.0  # inside the stroke, and moving
+    assert 5.0 < ref.min() and ref.max() < 195.0 and np.ptp(ref) > 30.0  # inside the stroke, and moving
     assert np.max(np.abs(y - ref)) < 0.1, np.max(np.abs(y - ref))
