@@ -334,6 +334,7 @@ class TuningConfig:
     holdout_n: int = 1000
     dtype: str = "float64"
     checkpoint_every: int = 10
+    duration_s: float | None = None   # horizon of the tuning batch (default: experiment.duration_s)
     aggregation: str = "cvar"
     cvar_beta: float = 0.8
     smooth_max_tau: float = 0.1
@@ -806,6 +807,10 @@ def _parse_tuning(raw: dict) -> TuningConfig:
         wkw[f.name] = x
     kw["weights"] = TuningWeights(**wkw)
     kw["grid"] = _parse_grid(s.get("grid", {}))
+    if "duration_s" in s:
+        dur = _number("tuning.duration_s", s["duration_s"])
+        _check(dur >= 1.0, "tuning.duration_s", ">= 1 s (the steady-state window is the last second)", dur)
+        kw["duration_s"] = dur
     return TuningConfig(**kw)
 
 
@@ -922,6 +927,9 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
                  montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), pi=_parse_pi(raw),
                  pfc_o=_parse_pfc_o(raw, plant), physics_plant=_parse_physics_plant(raw, plant), source=source)
     _check_families(plant, cfg.perturbations)
+    if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > cfg.experiment.duration_s:
+        raise ConfigError(f"tuning.duration_s must be <= experiment.duration_s ({_fmt(cfg.experiment.duration_s)} s), "
+                          f"got {_fmt(cfg.tuning.duration_s)}")
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg
@@ -1010,7 +1018,8 @@ def config_to_dict(cfg: Config) -> dict:
 
 
 def _tuning_to_dict(t: TuningConfig) -> dict:
-    sec = {f.name: _plain(getattr(t, f.name)) for f in dataclasses.fields(t) if f.name not in ("weights", "grid")}
+    sec = {f.name: _plain(getattr(t, f.name)) for f in dataclasses.fields(t)
+           if f.name not in ("weights", "grid") and getattr(t, f.name) is not None}
     sec["weights"] = dataclasses.asdict(t.weights)
     g = t.grid
     grid: dict[str, Any] = {"mode": g.mode, "samples": g.samples, "seed": g.seed, "chunk_size": g.chunk_size}

@@ -4,6 +4,7 @@ hunting metric and the physics plant's config checks."""
 import json
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -158,3 +159,31 @@ def test_physics_config_errors_name_the_field():
         load_config(PAPER, ["plant.kind=linear"])
     with pytest.raises(ConfigError, match=r"^montecarlo.hunting_limit_mm must be > 0 mm"):
         load_config(PHYSICS, ["montecarlo.hunting_limit_mm=0"])
+
+
+def test_tuner_batch_runs_the_smooth_physics_plant():
+    """The tuner's batch holds the physics plant with its smooth friction, and its loss has a
+    finite gradient that agrees with central differences along a random direction."""
+    from tuning.problem import make_problem
+
+    cfg = load_config(PHYSICS, ["tuning.n_plants=1", "experiment.distances_mm=[60.0]"])
+    prob = make_problem(cfg, steps=120)
+    plant = prob.batch.plant
+    assert isinstance(plant, ph.PhysicsPlant) and plant.friction == "smooth" and plant.mass.shape == (2,)
+    assert float(plant.mass[1]) != float(plant.mass[0])  # scenario 1 carries its payload
+    flat, unravel = jax.flatten_util.ravel_pytree(prob.theta0())
+    data = prob.batch.data()
+    f = jax.jit(lambda v: prob.loss(unravel(v), data)[0])
+    val, g = jax.value_and_grad(f)(flat)
+    assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    d = jnp.asarray(np.random.default_rng(0).standard_normal(flat.shape))
+    h = 1e-5
+    fd = (float(f(flat + h * d)) - float(f(flat - h * d))) / (2 * h)
+    assert float(jnp.dot(g, d)) == pytest.approx(fd, rel=2e-2, abs=1e-6)
+
+
+def test_tuning_duration_is_checked():
+    with pytest.raises(ConfigError, match=r"^tuning.duration_s must be >= 1 s"):
+        load_config(PHYSICS, ["tuning.duration_s=0.5"])
+    with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s"):
+        load_config(PHYSICS, ["tuning.duration_s=30.0"])

@@ -127,7 +127,12 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
             raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
                               f"{src} = {_show(v)}")
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
-    T = cfg.steps if steps is None else int(steps)
+    if steps is not None:
+        T = int(steps)
+    elif t.duration_s is not None:
+        T = int(round(t.duration_s / cfg.plant.Ts))
+    else:
+        T = cfg.steps
     # Checkpointed scan blocks (see ngmpc_jax.closed_loop.rollout): on the paper's problem a
     # reverse-mode step took 0.14 s with blocks of 10 samples and 0.20 s without, and at
     # 4096 scenarios peak memory fell from 2.8 GB to 0.9 GB (benchmarks/gradient.py).
