@@ -158,13 +158,16 @@ def _cmd_reproduce(args, cfg) -> None:
             o = tune_baseline(cfg, kind, progress=False)
             tuned[kind] = o
             cfg = o.tuned_config
-    rows, runs = reproduce(cfg)
+    physics = cfg.plant.kind == "physics"
+    rows, runs = reproduce(cfg, "physics" if physics else "nominal")
     found = claims(rows)
-    cal = calibrate(cfg)
-    pert, ps = perturbation_of(cal.values, 1)
-    cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
-    cal_found = claims(cal_rows)
-    rows = rows + cal_rows
+    cal = cal_found = None
+    if not physics:  # the calibrated plant is the linear model with fitted perturbations
+        cal = calibrate(cfg)
+        pert, ps = perturbation_of(cal.values, 1)
+        cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
+        cal_found = claims(cal_rows)
+        rows = rows + cal_rows
     name = Path(cfg.source).name
     with atomic_dir(args.out) as tmp:
         buf = io.StringIO()
@@ -177,13 +180,19 @@ def _cmd_reproduce(args, cfg) -> None:
                  f"k_nl(e), k = {cfg.nonlinear_gain.k:g}, e_max = {cfg.nonlinear_gain.e_max:g} mm (Figure 6)")
         for d in cfg.experiment.distances_mm:
             plot_controllers(tmp / f"figure8_step_{d:g}.png", cfg.plant.Ts, runs, d,
-                             f"step to {d:g} mm on the identified model ({name}; Figure 8)")
+                             f"step to {d:g} mm on the {'physics plant' if physics else 'identified model'} "
+                             f"({name}; Figure 8)")
         (tmp / "report.md").write_text(_reproduce_report(cfg, rows, found, cal, cal_found, tuned))
-        head = (f"# Calibrated plant: {cfg.source} with fixed perturbations fitted by `ngmpc reproduce-paper` so that\n"
-                f"# simulated CMPC matches the paper's CMPC rise and settling times; worst relative error "
-                f"{100 * cal.error:.1f} % (target 10 %).\n\n")
-        (tmp / "paper_calibrated.toml").write_text(head + tomli_w.dumps(calibrated_config(cfg, cal.values)))
+        if cal is not None:
+            head = (f"# Calibrated plant: {cfg.source} with fixed perturbations fitted by `ngmpc reproduce-paper` so that\n"
+                    f"# simulated CMPC matches the paper's CMPC rise and settling times; worst relative error "
+                    f"{100 * cal.error:.1f} % (target 10 %).\n\n")
+            (tmp / "paper_calibrated.toml").write_text(head + tomli_w.dumps(calibrated_config(cfg, cal.values)))
     held = sum(c["holds"] for c in found)
+    if physics:
+        print(f"Table 2 on {cfg.source}: {len(rows)} rows on the physics plant beside the paper's measurements; {held} of "
+              f"{len(found)} claims hold at every distance. Wrote {args.out}/")
+        return
     print(f"Table 2 on {cfg.source}: {len(rows)} rows (identified model and calibrated plant) beside the paper's "
           f"measurements; {held} of {len(found)} claims hold at every distance on the identified model, "
           f"{sum(c['holds'] for c in cal_found)} on the calibrated plant, whose CMPC matches the paper's t_r and t_s to "
@@ -193,7 +202,8 @@ def _cmd_reproduce(args, cfg) -> None:
 def _reproduce_report(cfg, rows, found, cal, cal_found, tuned) -> str:
     f = lambda v, s=".3f": "" if v is None else format(v, s)  # noqa: E731
     L = [f"# The paper's comparison in simulation: {cfg.source}", "",
-         "Plant: `nominal`, the identified linear model of eq. (1) (no perturbations). CMPC and NG-CMPC use the "
+         ("Plant: `nominal`, the identified linear model of eq. (1) (no perturbations). " if cal is not None else "")
+         + "CMPC and NG-CMPC use the "
          "config's Table 1 parameters and give exactly what `ngmpc simulate` gives. The paper gives no parameters for "
          + ("PI or PFC-O, so both were tuned here with the same scenario batch, objective and optimiser as NG-CMPC "
             f"(`ngmpc tune --controller pi|pfc-o`): PI kp {cfg.pi.kp:.4g}, ki {cfg.pi.ki:.4g} ({cfg.pi.anti_windup}; "
@@ -202,18 +212,25 @@ def _reproduce_report(cfg, rows, found, cal, cal_found, tuned) -> str:
             f"{tuned['pfc-o'].loss_tuned:.4g}). " if tuned else
             f"PI or PFC-O: they use the config's `[pi]` (kp {cfg.pi.kp:g}, ki {cfg.pi.ki:g}) and `[pfc_o]` (CLRT "
             f"{cfg.pfc_o.clrt_s:g} s) as given (`--no-tune-baselines`). ") +
-         "Rows with `plant = calibrated` use the identified model with fixed perturbations fitted so that CMPC matches "
-         "the paper's CMPC column (below; written as `paper_calibrated.toml`).", "",
+         ("Rows with `plant = calibrated` use the identified model with fixed perturbations fitted so that CMPC matches "
+          "the paper's CMPC column (below; written as `paper_calibrated.toml`)." if cal is not None else
+          "Plant: `physics`, the physics model of `[physics_plant]` (docs/physics-plant.md), which the controllers do "
+          "not know: they are designed on the identified `[plant]`."), "",
          "| distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['distance_mm']:g} | {r['controller']} | {f(r['t_r_s'])} | {f(r['paper_t_r_s'])} | "
                  f"{f(r['t_s_s'])} | {f(r['paper_t_s_s'])} | {f(r['overshoot_pct'])} | {f(r['paper_overshoot_pct'])} | "
                  f"{f(r['e_ss_mm'], '.2e')} | {f(r['paper_e_ss_mm'])} |")
-    L += ["", "## The paper's claims on the identified model", "", "| claim | holds | numbers (simulated) |", "|---|---|---|"]
+    L += ["", f"## The paper's claims on the {'identified model' if cal is not None else 'physics plant'}", "",
+          "| claim | holds | numbers (simulated) |", "|---|---|---|"]
     for c in found:
         verdict = "yes" if c["holds"] else f"**no** ({c['holds_at']} of {c['of']} distances)"
         L.append(f"| {c['claim']} | {verdict} | {c['numbers']} |")
+    if cal is None:
+        L += ["", "On the physics plant the rod can stick near the target: see `peak_to_peak_mm` in `ngmpc simulate` "
+              "and the `hunting` failures of `ngmpc montecarlo`.", ""]
+        return "\n".join(L)
     L += ["", "## The claims on the calibrated plant", "", "| claim | holds | numbers (simulated) |", "|---|---|---|"]
     for c in cal_found:
         verdict = "yes" if c["holds"] else f"**no** ({c['holds_at']} of {c['of']} distances)"

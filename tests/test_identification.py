@@ -187,3 +187,43 @@ def test_tuning_duration_is_checked():
         load_config(PHYSICS, ["tuning.duration_s=0.5"])
     with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s"):
         load_config(PHYSICS, ["tuning.duration_s=30.0"])
+
+
+def test_reproduce_paper_on_the_physics_plant(capsys, tmp_path):
+    import csv
+
+    rc = main(["reproduce-paper", str(PHYSICS), "--out", str(tmp_path / "rp"), "--no-tune-baselines",
+               "--set", "experiment.duration_s=4.0"])
+    assert rc == 0, capsys.readouterr().err
+    rows = list(csv.DictReader(open(tmp_path / "rp" / "table2.csv")))
+    assert len(rows) == 12 and {r["plant"] for r in rows} == {"physics"}
+    assert not (tmp_path / "rp" / "paper_calibrated.toml").exists()  # the linear calibration does not apply
+    # the CMPC rows are what `ngmpc simulate` gives on the physics plant
+    capsys.readouterr()
+    main(["simulate", str(PHYSICS), "--controller", "cmpc", "--json", "--set", "experiment.duration_s=4.0"])
+    sim = {r["distance_mm"]: r for r in json.loads(capsys.readouterr().out)["results"]}
+    for r in rows:
+        if r["controller"] == "CMPC":
+            assert float(r["t_r_s"]) == pytest.approx(sim[float(r["distance_mm"])]["rise_time_s"], rel=1e-12)
+
+
+def test_calibrate_physics_script(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "scripts/calibrate_physics.py", str(PHYSICS), "--n", "2", "--out",
+                        str(tmp_path / "cal")], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "cal" / "candidates.csv")))
+    assert len(rows) == 2
+    best = load_config(tmp_path / "cal" / "best.toml")
+    assert best.plant.kind == "physics"
+    # candidate 0 is the config's own [physics_plant]: its fit is the one the identification gives
+    from ngmpc_jax.identification import identify
+    from ngmpc_jax.scenarios import simulated_plant
+
+    cfg = load_config(PHYSICS)
+    zero = next(r for r in rows if float(r["coulomb_N"]) == cfg.physics_plant.coulomb_N)
+    assert float(zero["fit_pct"]) == pytest.approx(identify(simulated_plant(cfg)).fit_pct, rel=1e-9)
