@@ -100,9 +100,6 @@ class PhysicsPlant:
     def h(self) -> float:
         return self.Ts / self.substeps
 
-    def replace(self, **kw) -> "PhysicsPlant":
-        return dataclasses.replace(self, **kw)
-
 
 class PhysicsState(NamedTuple):
     x: object       # m

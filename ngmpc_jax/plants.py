@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ._soa import split
-from .model import Plant, PlantState, plant_init
+from .model import Plant, plant_init
 from .perturbations import Perturbation, PerturbationStatic, PerturbedState, command_path, perturbed_init, perturbed_step
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
@@ -72,5 +72,3 @@ def step(plant, pert: Perturbation, ps: PerturbationStatic, s: PerturbedState, u
         return PerturbedState(physics_step(plant, s.plant, u), line)
     return perturbed_step(plant, pert, ps, s, u)
 
-
-_ = PlantState  # re-exported type for annotations

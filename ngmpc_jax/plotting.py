@@ -210,19 +210,10 @@ def plot_controllers(path, Ts: float, runs: dict, distance: float, title: str) -
 
 
 def plot_identification(path, Ts: float, u, y, y_sim, title: str) -> None:
-    """Measured (physics plant) against simulated (identified model) output, and the input."""
+    """Measured (physics plant) against simulated (identified model) output, over the input."""
     t = np.arange(len(u)) * Ts
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (ax_y, ax_u) = _step_figure()
     ax_y.plot(t, y, color="tab:blue", lw=1.2, label="physics plant (measured)")
     ax_y.plot(t, y_sim, color="tab:orange", lw=1.0, label="identified ARX(3), simulated")
-    ax_y.set_ylabel("y (mm)")
-    ax_y.legend(fontsize=8)
-    ax_y.grid(alpha=0.3)
     ax_u.step(t, u, where="post", color="k", lw=0.8)
-    ax_u.set_ylabel("u (PWM counts)")
-    ax_u.set_xlabel("t (s)")
-    ax_u.grid(alpha=0.3)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish_step_figure(fig, ax_y, ax_u, path, title)

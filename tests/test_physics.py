@@ -1,7 +1,6 @@
 """The physics plant against independent physics: polytropic chambers, ISO 6358 flow by hand,
 stiction, energy at the end stops, and scipy's solve_ivp on a textbook transcription."""
 
-import dataclasses
 import math
 
 import jax

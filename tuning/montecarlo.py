@@ -28,7 +28,7 @@ from ngmpc_jax.config import Config
 from ngmpc_jax.design import make_design, static_from_config
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.metrics import METRIC_NAMES
-from ngmpc_jax.model import Plant, plant_from_config
+from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
 from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
@@ -51,21 +51,17 @@ class MonteCarloResult:
     steps: int
 
 
-def _chunk_plant(cfg: Config, scen: ScenarioSet, n_dist: int):
-    return simulated_plant(cfg, scen, n_dist)
-
-
 def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False, controller="ng-cmpc"):
     n_dist = dist.size
     pert = jax.tree.map(lambda x: jnp.repeat(x, n_dist, axis=0), perturbation_arrays(scen, offset))
     if controller in BASELINES:
-        return baseline_rollout(controller, params, jnp.asarray(np.tile(dist, scen.n)), _chunk_plant(cfg, scen, n_dist),
+        return baseline_rollout(controller, params, jnp.asarray(np.tile(dist, scen.n)), simulated_plant(cfg, scen, n_dist),
                                 plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts,
                                 band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min, u_max=cfg.mpc.u_max,
                                 coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
                                 dtype=cfg.montecarlo.dtype, trajectories=trajectories, perturbation=pert,
                                 perturbation_static=pstatic)
-    return rollout(params, jnp.asarray(np.tile(dist, scen.n)), _chunk_plant(cfg, scen, n_dist),
+    return rollout(params, jnp.asarray(np.tile(dist, scen.n)), simulated_plant(cfg, scen, n_dist),
                    plant_from_config(cfg.plant), static=static_from_config(cfg), steps=cfg.steps,
                    Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, dtype=cfg.montecarlo.dtype,
                    trajectories=trajectories, perturbation=pert, perturbation_static=pstatic, smooth=False)
