@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from . import metrics as _m
 from . import plants
 from ._soa import dot, matvec, split
-from .closed_loop import _FLOAT_FIELDS, RolloutResult, _plants
+from .closed_loop import _FLOAT_FIELDS, RolloutResult
 from .model import Plant
 from .observer import observer_gain
 from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
@@ -197,7 +197,7 @@ def baseline_rollout(kind: str, params, distances_mm, plant: Plant, design_plant
     f64 = jnp.float64
     params = jax.tree.map(lambda x: jnp.asarray(x, f64), params)
     dist = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
-    plant, design_plant = _plants(plant, design_plant, dist.shape[0])
+    plant, design_plant = plants.canonical(plant, design_plant, dist.shape[0])
     if perturbation is None:
         nom = nominal_perturbation()
         perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (dist.shape[0],) + x.shape), nom)

@@ -138,7 +138,7 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
     params = _cast(Params(*params), f64)
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     B = distances_mm.shape[0]
-    plant, design_plant = _plants(plant, design_plant, B)
+    plant, design_plant = plants.canonical(plant, design_plant, B)
     if perturbation is None:
         nom = nominal_perturbation()
         perturbation = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), nom)
@@ -163,21 +163,6 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
         args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
     out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"])
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
-
-
-def _plants(plant, design_plant, B: int):
-    """Canonical float64 ``(plant, design_plant)``; a physics plant is broadcast to ``(B,)`` leaves."""
-    f64 = jnp.float64
-    if plants.is_physics(plant):
-        if design_plant is None:
-            raise ValueError("design_plant (the identified linear model) is required with a physics plant")
-        return plants.broadcast(plant, B), _cast(Plant(*design_plant), f64)
-    plant = _cast(Plant(*plant), f64)
-    if design_plant is None:
-        if plant.Ap.ndim == 3:
-            raise ValueError("design_plant (the nominal model) is required when plant is batched")
-        return plant, plant
-    return plant, _cast(Plant(*design_plant), f64)
 
 
 def padding(B: int, n_dev: int = 1) -> int:

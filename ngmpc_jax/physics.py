@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["PhysicsPlant", "PhysicsState", "physics_plant", "physics_init", "physics_output", "physics_step",
-           "iso6358_flow", "effective_duty", "derivatives", "pressure_force", "mechanical_energy",
+           "iso6358_flow", "effective_duty", "volumes", "derivatives", "pressure_force", "mechanical_energy",
            "R_AIR", "RHO0", "T0", "LAMINAR_RATIO", "U_FULL"]
 
 R_AIR = 287.05        # J/(kg K), dry air
@@ -195,11 +195,15 @@ def _stribeck(pp: PhysicsPlant, v):
     return pp.F_c + e, -2.0 * r / pp.v_s * e
 
 
+def volumes(pp: PhysicsPlant, x):
+    """Chamber volumes ``(V1, V2)`` (m^3) at rod position ``x``."""
+    return pp.V01 + pp.A1 * x, pp.V02 + pp.A2 * (pp.L - x)
+
+
 def derivatives(pp: PhysicsPlant, x, v, p1, p2, d1, d2, direction=None):
     """``(dx, dv, dp1, dp2)`` and the friction slope ``dF_f/dv`` (N s/m). ``direction`` (+-1)
     fixes the friction's sign (exact friction); ``None`` uses the smooth ``tanh(v / v_eps)``."""
-    V1 = pp.V01 + pp.A1 * x
-    V2 = pp.V02 + pp.A2 * (pp.L - x)
+    V1, V2 = volumes(pp, x)
     q1 = _chamber_flow(pp, d1, p1)
     q2 = _chamber_flow(pp, d2, p2)
     dp1 = pp.kappa / V1 * (pp.RT * q1 - p1 * pp.A1 * v)
@@ -264,8 +268,7 @@ def _substep(pp: PhysicsPlant, s: PhysicsState, d1, d2) -> PhysicsState:
     lo = x < 0.0
     hi = x > pp.L
     xc = jnp.clip(x, 0.0, pp.L)
-    V1c = pp.V01 + pp.A1 * xc
-    V2c = pp.V02 + pp.A2 * (pp.L - xc)
+    V1c, V2c = volumes(pp, xc)
     e1 = pp.A1 * (x - xc) / V1c
     e2 = -pp.A2 * (x - xc) / V2c
     k = pp.kappa
@@ -289,6 +292,5 @@ def physics_step(pp: PhysicsPlant, s: PhysicsState, u) -> PhysicsState:
 def mechanical_energy(pp: PhysicsPlant, s: PhysicsState):
     """``m v^2 / 2 + sum_i p_i V_i / (kappa - 1) + p_a (A1 - A2) x`` (J): conserved when both
     valves are shut (zero conductance) and there is no friction (closed adiabatic chambers)."""
-    V1 = pp.V01 + pp.A1 * s.x
-    V2 = pp.V02 + pp.A2 * (pp.L - s.x)
+    V1, V2 = volumes(pp, s.x)
     return 0.5 * pp.mass * s.v**2 + (s.p1 * V1 + s.p2 * V2) / (pp.kappa - 1.0) + pp.p_a * (pp.A1 - pp.A2) * s.x

@@ -21,7 +21,7 @@ from .model import Plant, plant_init
 from .perturbations import Perturbation, PerturbationStatic, PerturbedState, command_path, perturbed_init, perturbed_step
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
-__all__ = ["is_physics", "prepare", "init", "output", "step", "batch_axis", "broadcast"]
+__all__ = ["is_physics", "canonical", "prepare", "init", "output", "step", "batch_axis", "broadcast"]
 
 
 def is_physics(plant) -> bool:
@@ -40,6 +40,26 @@ def broadcast(plant, B: int):
     if not is_physics(plant):
         return plant
     return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (B,)), plant)
+
+
+def _f64(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.float64), tree)
+
+
+def canonical(plant, design_plant, B: int):
+    """Float64 ``(plant, design_plant)`` for a rollout of ``B`` scenarios; a physics plant is
+    broadcast to ``(B,)`` leaves. ``design_plant`` (the linear model the controller is designed
+    on) defaults to ``plant`` for an unbatched linear plant and is required otherwise."""
+    if is_physics(plant):
+        if design_plant is None:
+            raise ValueError("design_plant (the identified linear model) is required with a physics plant")
+        return broadcast(plant, B), _f64(Plant(*design_plant))
+    plant = _f64(Plant(*plant))
+    if design_plant is None:
+        if plant.Ap.ndim == 3:
+            raise ValueError("design_plant (the nominal model) is required when plant is batched")
+        return plant, plant
+    return plant, _f64(Plant(*design_plant))
 
 
 def prepare(plant):

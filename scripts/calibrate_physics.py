@@ -37,9 +37,9 @@ def evaluate(cfg, pc) -> dict:
     from ngmpc_jax.identification import Excitation, identify
     from ngmpc_jax.model import Plant
     from ngmpc_jax.paper import paper_table2
-    from ngmpc_jax.physics import physics_plant
+    from ngmpc_jax.scenarios import simulated_plant
 
-    pp = physics_plant(pc, stroke_mm=cfg.plant.stroke_mm, supply_pressure_MPa=cfg.plant.supply_pressure_MPa, Ts=cfg.plant.Ts)
+    pp = simulated_plant(dataclasses.replace(cfg, physics_plant=pc))
     try:
         idf = identify(pp, Excitation())
     except ConfigError:
