@@ -20,6 +20,7 @@ from __future__ import annotations
 from . import _x64  # noqa: F401  (float64 on)
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -53,6 +54,12 @@ class Static:
     du_min: float | None = None
     du_max: float | None = None
     qp_iterations: int = 0
+    # Valid measurement and reference ranges, mm (ngmpc_jax.controller): a measurement outside
+    # [y_min, y_max] is a sensor fault; a reference outside [r_min, r_max] is clamped.
+    y_min: float = -math.inf
+    y_max: float = math.inf
+    r_min: float = -math.inf
+    r_max: float = math.inf
 
     @property
     def has_rate_limits(self) -> bool:
@@ -94,7 +101,7 @@ def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
     M = dmpc.amplitude_rows(Al, L0, static.n_constrained)
     Mdu = dmpc.rate_rows(Al, L0, static.n_constrained)
     return Design(A, B, C, Al, L0, Omega, Psi, K_mpc, K_obs, K_eta, M, Mdu,
-                  qp_data(Omega, L0, M, Mdu, static))
+                  qp_data(Omega, Psi, L0, M, Mdu, static))
 
 
 def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
@@ -118,7 +125,10 @@ def static_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Static:
     actuator limit, so ``max_abs_u_pwm`` shows what such a command would ask of the valves)."""
     m = cfg.mpc
     if controller == "mpc":
-        return Static(Np=m.Np, N=m.N, n_constrained=1, u_min=-1e12, u_max=1e12, qp_iterations=m.qp_iterations)
+        sf = cfg.safety_ranges()
+        return Static(Np=m.Np, N=m.N, n_constrained=1, u_min=-1e12, u_max=1e12, qp_iterations=m.qp_iterations,
+                      y_min=sf[0], y_max=sf[1], r_min=sf[2], r_max=sf[3])
+    sf = cfg.safety_ranges()
     return Static(Np=m.Np, N=m.N, n_constrained=m.n_constrained, u_min=m.u_min,
                   u_max=m.u_max, du_min=m.du_min, du_max=m.du_max,
-                  qp_iterations=m.qp_iterations)
+                  qp_iterations=m.qp_iterations, y_min=sf[0], y_max=sf[1], r_min=sf[2], r_max=sf[3])

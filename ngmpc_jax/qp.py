@@ -1,4 +1,4 @@
-"""The input-constrained problem of eq. (26), solved inside the traced loop.
+"""The input-constrained problem of eq. (26), solved exactly inside the traced loop.
 
 Problem at each sample (``eta`` has ``N`` entries, ``m = n_constrained``)::
 
@@ -6,48 +6,30 @@ Problem at each sample (``eta`` has ``N`` entries, ``m = n_constrained``)::
     subject to  u_min - u(k-1) <= M eta   <= u_max - u(k-1)     (m rows, eq. 26)
                 du_min         <= Mdu eta <= du_max              (m rows, if rate limits are set)
 
-Stack the constrained functionals as ``G`` (``P = m`` rows, or ``2m - 1``
-with rate limits: ``Mdu[0] = M[0] = L(0)^T`` share a row) with
-lower and upper bounds ``l <= G eta <= h``. The unconstrained optimum is
-``eta_u = -Omega^-1 Psi xs``.
-
 ``m = 1`` (with or without rate limits)
-    Every constraint acts on ``L(0)^T eta``; the optimum is the unconstrained
-    ``du`` clipped to the intersection of the intervals, exactly.
+    Every constraint acts on ``L(0)^T eta``; the optimum is the unconstrained ``du``
+    clipped to the intersection of the intervals, exactly.
 
-``m > 1``: primal active-set method (Nocedal and Wright, Alg. 16.3)
-    ``eta = 0`` (``du = 0``) is always feasible, because ``u(k-1)`` is inside
-    the limits and ``du_min <= 0 <= du_max`` (config.py rejects any other rate
-    window as infeasible). Starting there with an empty working
-    set ``W``, each iteration solves the equality-constrained problem on ``W``
-    in range-space form,
-    ``lambda_W = (G_W Omega^-1 G_W^T)^-1 (G_W eta_u - b_W)``,
-    ``eta_W = eta_u - Omega^-1 G_W^T lambda_W``,
-    then steps towards ``eta_W`` until the first blocking constraint, which
-    joins ``W``. At ``eta_W`` it stops if every multiplier has the right sign
-    (``lambda >= 0`` on upper bounds, ``<= 0`` on lower ones); otherwise it drops
-    the most negative one. Every iterate is feasible, so stopping at the
-    iteration limit still gives admissible inputs. The loop has fixed shapes and
-    a bounded count (``lax.while_loop``; default limit ``3 (P + N)``).
+``m > 1``
+    The projection form and the dual active-set method (Goldfarb-Idnani) of
+    :mod:`ngmpc_jax.dual_qp`, which specifies the algorithm, its constants and a NumPy
+    reference; this module is the same algorithm with fixed shapes (``lax.while_loop``,
+    at most ``mpc.qp_iterations`` steps, default ``3 (P + N)``), written so that it
+    vectorises over a batch: one-hot row selection instead of gathers, an unrolled
+    modified Gram-Schmidt over the ``N`` active slots. Samples whose unconstrained
+    optimum is feasible (most) run no iteration.
 
 Exactness and gradients
-    When the search stops, ``eta`` is the solution of the KKT system on its
-    final working set, hence exact on that active set. The derivative is defined
-    by a ``custom_jvp`` rule: the derivative of that closed-form KKT solution
-    with the working set held fixed, which is the implicit-function derivative
-    of the KKT conditions for a non-degenerate active set (forward and reverse
-    mode; checked against finite differences at active constraints). A search
-    cut off by the iteration limit returns its last (feasible) iterate with a
-    zero derivative.
+    The returned ``z`` is the projection of ``z_u`` onto the affine hull of the final
+    active set, recomputed from the data (polished), so it does not carry the search's
+    round-off. The derivative is a ``custom_jvp`` rule: the derivative of that projection
+    with the active set held fixed, which is the implicit-function derivative of the KKT
+    conditions at a non-degenerate solution (forward and reverse mode). A search cut off
+    by the iteration limit returns its polished last iterate with a zero derivative.
 
 Safeguard
-    The returned ``du`` is clipped so that ``u = u(k-1) + du`` is in
-    ``[u_min, u_max]`` (and ``du`` in the rate window), and a non-finite ``du``
-    becomes 0 (hold the input). On exact arithmetic neither does anything;
-    they stop round-off, or a search cut short, from ever commanding more than
-    the valve allows. A row joins the working set only while it has fewer than
-    ``N`` rows and only if the step moves towards it by more than round-off, so
-    a float32 search cannot build a singular working set.
+    The returned ``du`` is non-finite -> 0, then clipped to the first sample's interval;
+    the controller clips ``u`` itself to ``[u_min, u_max]`` (:mod:`ngmpc_jax.controller`).
 """
 
 from __future__ import annotations
@@ -59,48 +41,53 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
 
+from . import dual_qp
 from ._soa import dot, matvec
 
-__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve_eta", "row_bounds", "default_iterations", "n_rows"]
+__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "SearchState", "row_bounds",
+           "default_iterations", "n_rows"]
 
 
 class QPData(NamedTuple):
     """Design-time QP quantities for one parameter set (independent of the state).
 
-    ``G (P, N)`` constrained functionals; ``W = Omega^-1 G^T (N, P)``;
-    ``H = G Omega^-1 G^T (P, P)``; ``c = W^T L(0) (P,)`` maps multipliers to ``du``.
+    ``G (P, N)`` constrained rows; ``T (N, N)`` with ``eta = T z``; ``Kz (N, n+1)`` with
+    ``z_u = -Kz xs``; ``Ghat (P, N)`` the normalised rows of ``G T`` and ``nu (P,)`` their
+    norms (0: a row that bounds nothing); ``c (N,)`` with ``du = c . z``. See
+    :mod:`ngmpc_jax.dual_qp`.
     """
 
     G: object
-    W: object
-    H: object
+    T: object
+    Kz: object
+    Ghat: object
+    nu: object
     c: object
 
 
-def qp_data(Omega, L0, M, Mdu, static) -> QPData:
-    """Stack the constrained rows and precompute ``Omega^-1 G^T`` and the Gram matrix."""
-    rows = [M]
-    if static.has_rate_limits:
-        # Mdu[0] = L(0)^T = M[0]: the first sample's rate and amplitude limits bound the same
-        # functional, so they share one row (bounds intersected in row_bounds); two identical
-        # rows would make the working-set Gram matrix singular when both bind.
-        rows.append(Mdu[1:])
-    G = jnp.concatenate(rows, axis=0)
-    W = jnp.linalg.solve(Omega, G.T)
-    H = G @ W
-    return QPData(G, W, H, W.T @ L0)
+def qp_data(Omega, Psi, L0, M, Mdu, static) -> QPData:
+    """The projection form of :mod:`ngmpc_jax.dual_qp` (traced, differentiable)."""
+    G = dual_qp.stack_rows(M, Mdu, static.has_rate_limits, jnp)
+    Lc = jnp.linalg.cholesky(Omega)
+    N = Omega.shape[0]
+    T = solve_triangular(Lc, jnp.eye(N, dtype=Omega.dtype), lower=True).T
+    Kz = solve_triangular(Lc, Psi, lower=True)
+    A = G @ T
+    nu2 = jnp.sum(A * A, axis=1)
+    live = nu2 > jnp.finfo(A.dtype).tiny
+    nu_safe = jnp.sqrt(jnp.where(live, nu2, 1.0))
+    Ghat = jnp.where(live[:, None], A / nu_safe[:, None], 0.0)
+    return QPData(G, T, Kz, Ghat, jnp.where(live, nu_safe, 0.0), T.T @ L0)
 
 
 def n_rows(static) -> int:
-    """``P``: ``m`` amplitude rows, plus ``m - 1`` rate rows if rate limits are set."""
-    m = static.n_constrained
-    return 2 * m - 1 if static.has_rate_limits else m
+    return dual_qp.n_rows(static.n_constrained, static.has_rate_limits)
 
 
 def default_iterations(static) -> int:
-    P = n_rows(static)
-    return static.qp_iterations or 3 * (P + static.N)
+    return static.qp_iterations or dual_qp.default_iterations(static.n_constrained, static.N, static.has_rate_limits)
 
 
 def du_bounds(static, u_prev):
@@ -130,157 +117,258 @@ def row_bounds(static, u_prev, dtype):
     return jnp.concatenate([lo, r * d_lo]), jnp.concatenate([hi, r * d_hi])
 
 
-def _masked_solve(H, rhs, active):
-    """Solve ``H_AA x_A = rhs_A`` with ``x = 0`` off the active set ``A`` (``H`` SPD on ``A``).
+class SearchState(NamedTuple):
+    z: object       # (N,) current iterate
+    slots: object   # (N,) int32: active one-sided constraint per slot, -1 if free
+    u: object       # (N,) multipliers of the slots
+    p: object       # () int32: the constraint being added, -1 if none
+    u_p: object     # () its multiplier
+    it: object      # () int32 steps taken
+    status: object  # () int32: 0 searching, 1 optimal, 2 cut off (iteration limit)
+    skip: object    # (2P,) bool: constraints the active set implies (set aside until it changes)
 
-    Unrolled Cholesky on the masked matrix (identity off ``A``), written with
-    scalar arithmetic so it vectorises over a batch.
+    @property
+    def done(self):
+        return self.status == 1
+
+
+class _Cons(NamedTuple):
+    """The ``2P`` one-sided constraints of a sample (see :mod:`ngmpc_jax.dual_qp`)."""
+
+    sign: object
+    b: object       # normalised bounds (0 where invalid)
+    absb: object    # |bound| in counts (0 where invalid)
+    valid: object
+    nu2: object
+
+
+def _constraints(qd: QPData, l, h) -> _Cons:
+    nu = qd.nu
+    live = nu > 0
+    nun = jnp.where(live, nu, 1.0)
+    fh, fl = jnp.isfinite(h), jnp.isfinite(l)
+    h0, l0 = jnp.where(fh, h, 0.0), jnp.where(fl, l, 0.0)
+    valid = jnp.concatenate([live & fh, live & fl])
+    b = jnp.where(valid, jnp.concatenate([h0 / nun, -l0 / nun]), 0.0)
+    absb = jnp.where(valid, jnp.abs(jnp.concatenate([h0, l0])), 0.0)
+    P = nu.shape[0]
+    sign = jnp.concatenate([jnp.ones((P,), nu.dtype), -jnp.ones((P,), nu.dtype)])
+    return _Cons(sign, b, absb, valid, jnp.concatenate([nu, nu]))
+
+
+def _mv(M, x):
+    """``M @ x`` for a ``(P, N)`` matrix as explicit multiply-adds over ``N`` (elementwise over ``P``).
+
+    Written out so that the summation order is fixed: under ``vmap`` XLA would otherwise pick
+    a batched matrix product whose blocking, and so whose rounding, depends on the batch size.
     """
-    P = H.shape[0]
-    act = active
-    S = [[jnp.where(act[i] & act[j], H[i, j], jnp.where(i == j, 1.0, 0.0).astype(H.dtype))
-          for j in range(P)] for i in range(P)]
-    b = [jnp.where(act[i], rhs[i], 0.0) for i in range(P)]
-    L = [[None] * P for _ in range(P)]
-    for j in range(P):
-        s = S[j][j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(H.dtype).tiny))
-        L[j][j] = d
-        for i in range(j + 1, P):
-            t = S[i][j]
-            for k in range(j):
-                t = t - L[i][k] * L[j][k]
-            L[i][j] = t / d
-    y = [None] * P
-    for i in range(P):
-        t = b[i]
-        for k in range(i):
-            t = t - L[i][k] * y[k]
-        y[i] = t / L[i][i]
-    x = [None] * P
-    for i in reversed(range(P)):
-        t = y[i]
-        for k in range(i + 1, P):
-            t = t - L[k][i] * x[k]
-        x[i] = t / L[i][i]
+    acc = M[:, 0] * x[0]
+    for k in range(1, x.shape[0]):
+        acc = acc + M[:, k] * x[k]
+    return acc
+
+
+def _dot(a, b):
+    acc = a[0] * b[0]
+    for k in range(1, a.shape[0]):
+        acc = acc + a[k] * b[k]
+    return acc
+
+
+def _violations(qd: QPData, cons: _Cons, z):
+    """Normalised violations ``s (2P,)``, in counts ``v``, and the tolerances ``tau``."""
+    Gz = _mv(qd.Ghat, z)
+    mag = _mv(jnp.abs(qd.Ghat), jnp.abs(z))
+    s = cons.sign * jnp.concatenate([Gz, Gz]) - cons.b
+    eps = jnp.finfo(z.dtype).eps
+    tau = dual_qp.TOL_FACTOR * eps * (cons.nu2 * jnp.concatenate([mag, mag]) + cons.absb)
+    return s, cons.nu2 * s, tau
+
+
+def _slot_normals(qd: QPData, cons: _Cons, slots):
+    """``(N slots, N)`` normals of the active slots (zero rows for free slots), by one-hot products."""
+    P = qd.nu.shape[0]
+    j = jnp.where(slots >= 0, slots, 0)
+    row = jnp.where(j >= P, j - P, j)
+    sgn = jnp.where(j >= P, -1.0, 1.0).astype(qd.Ghat.dtype)
+    out = []
+    for i in range(slots.shape[0]):
+        pick = (row[i] == jnp.arange(P, dtype=jnp.int32)) & (slots[i] >= 0)
+        # exact: a sum of zeros and one entry per column
+        out.append(sgn[i] * jnp.sum(jnp.where(pick[:, None], qd.Ghat, 0.0), axis=0))
+    return jnp.stack(out)
+
+
+def _qr(normals, active):
+    """Modified Gram-Schmidt, twice, in slot order: lists ``Q[i] (N,)`` and ``R[i][k]``."""
+    S = normals.shape[0]
+    dt = normals.dtype
+    Q = []
+    R = [[jnp.zeros((), dt) for _ in range(S)] for _ in range(S)]
+    for i in range(S):
+        v = normals[i]
+        for _ in range(2):
+            for j in range(i):
+                c = _dot(Q[j], v)
+                R[j][i] = R[j][i] + c
+                v = v - c * Q[j]
+        nrm2 = _dot(v, v)
+        rii = jnp.sqrt(jnp.where(active[i], nrm2, 1.0))
+        R[i][i] = rii
+        Q.append(jnp.where(active[i], v / rii, 0.0))
+    return Q, R
+
+
+def _combine(w, Q):
+    """``sum_i w[i] Q[i]`` in slot order."""
+    acc = w[0] * Q[0]
+    for i in range(1, len(Q)):
+        acc = acc + w[i] * Q[i]
+    return acc
+
+
+def _back(R, w, active):
+    S = len(w)
+    x = [None] * S
+    for i in reversed(range(S)):
+        t = w[i]
+        for k in range(i + 1, S):
+            t = t - R[i][k] * x[k]
+        x[i] = jnp.where(active[i], t / R[i][i], 0.0)
     return jnp.stack(x)
 
 
-class _ASState(NamedTuple):
-    eta: object     # (N,) current feasible iterate
-    side: object    # (P,) int8: +1 upper bound in W, -1 lower bound in W, 0 not in W
-    done: object    # () bool: KKT conditions hold at eta
-    it: object      # () int32
+def _forward_t(R, b, active):
+    S = len(b)
+    x = [None] * S
+    for i in range(S):
+        t = b[i]
+        for k in range(i):
+            t = t - R[k][i] * x[k]
+        x[i] = jnp.where(active[i], t / R[i][i], 0.0)
+    return jnp.stack(x)
 
 
-def _active_set(qd: QPData, eta_u, l, h, max_iter: int):
-    """The primal active-set search. Returns the final ``_ASState``."""
-    G, W, H = qd.G, qd.W, qd.H
-    dtype = eta_u.dtype
-    P, N = G.shape
-    Geta_u = G @ eta_u
-    tol = 1e-9 * (1.0 + jnp.max(jnp.abs(jnp.where(jnp.isfinite(h), h, 0.0)))
-                  + jnp.max(jnp.abs(jnp.where(jnp.isfinite(l), l, 0.0))))
-    idx = jnp.arange(P)
+def _search(qd: QPData, z_u, l, h, max_iter: int) -> SearchState:
+    """The dual active-set search of :mod:`ngmpc_jax.dual_qp`."""
+    P, N = qd.Ghat.shape
+    dt = z_u.dtype
+    eps = jnp.finfo(dt).eps
+    cons = _constraints(qd, l, h)
+    idx = jnp.arange(2 * P, dtype=jnp.int32)
+    slot_idx = jnp.arange(N, dtype=jnp.int32)
 
     def cond(s):
-        return (~s.done) & (s.it < max_iter)
-
-    eps = 64.0 * jnp.finfo(dtype).eps
-    G_abs = jnp.abs(G)
+        return s.status == 0
 
     def body(s):
-        active = s.side != 0
-        b = jnp.where(s.side > 0, h, jnp.where(s.side < 0, l, 0.0))
-        lam = _masked_solve(H, Geta_u - b, active)
-        eta_w = eta_u - W @ lam
-        p = eta_w - s.eta
-        Geta = G @ s.eta
-        Gp = G @ p
-        # A row can block only if the step moves towards it by more than round-off, and only
-        # while fewer than N rows are in W (N independent active rows fix eta: a vertex).
-        moving = jnp.abs(Gp) > eps * (G_abs @ jnp.abs(p) + G_abs @ jnp.abs(s.eta))
-        room = jnp.sum(active) < N
-        up = (~active) & room & moving & (Gp > 0) & jnp.isfinite(h)
-        dn = (~active) & room & moving & (Gp < 0) & jnp.isfinite(l)
-        a_up = jnp.where(up, (h - Geta) / jnp.where(up, Gp, 1.0), jnp.inf)
-        a_dn = jnp.where(dn, (l - Geta) / jnp.where(dn, Gp, 1.0), jnp.inf)
-        a_row = jnp.maximum(jnp.minimum(a_up, a_dn), 0.0)
-        j_block = jnp.argmin(a_row)
-        alpha = a_row[j_block]
-        blocked = alpha < 1.0
-        # Not blocked: eta_w is reached; check the multipliers' signs.
-        signed = jnp.where(active, s.side.astype(dtype) * lam, jnp.inf)
-        j_drop = jnp.argmin(signed)
-        optimal = signed[j_drop] >= -tol * (1.0 + jnp.max(jnp.abs(lam)))
-        eta = jnp.where(blocked, s.eta + alpha * p, eta_w)
-        side_add = jnp.where(idx == j_block, jnp.where(Gp[j_block] > 0, 1, -1).astype(s.side.dtype), s.side)
-        side_drop = jnp.where(idx == j_drop, jnp.zeros_like(s.side), s.side)
-        side = jnp.where(blocked, side_add, jnp.where(optimal, s.side, side_drop))
-        # A non-finite solve (a numerically singular working set) ends the search at the last
-        # feasible iterate, flagged as not optimal.
-        ok = jnp.all(jnp.isfinite(eta_w))
-        return _ASState(jnp.where(ok, eta, s.eta), jnp.where(ok, side, s.side),
-                        ok & (~blocked) & optimal, jnp.where(ok, s.it + 1, max_iter))
+        sv, v, tau = _violations(qd, cons, s.z)
+        in_act = jnp.any(s.slots[:, None] == idx[None, :], axis=0)
+        cand = cons.valid & (~in_act) & (v > tau) & (~s.skip)
+        need_pick = s.p < 0
+        p_new = jnp.argmax(jnp.where(cand, sv, -jnp.inf)).astype(jnp.int32)
+        none_left = need_pick & ~jnp.any(cand)
+        p = jnp.where(need_pick, p_new, s.p)
+        u_p = jnp.where(need_pick, jnp.zeros((), dt), s.u_p)
+        cut = (~none_left) & (s.it >= max_iter)
 
-    # Most samples are unconstrained: then eta_u is optimal and the loop runs no iteration.
-    feasible = jnp.all((Geta_u <= h) & (Geta_u >= l))
-    init = _ASState(jnp.where(feasible, eta_u, jnp.zeros((N,), dtype)), jnp.zeros((P,), jnp.int8),
-                    feasible, jnp.asarray(0, jnp.int32))
+        active = s.slots >= 0
+        Q, R = _qr(_slot_normals(qd, cons, s.slots), active)
+        n_p = _slot_normals(qd, cons, p[None])[0]
+        w = jnp.stack([_dot(Q[i], n_p) for i in range(N)])
+        d = n_p - _combine(w, Q)
+        d = d - _combine(jnp.stack([_dot(Q[i], d) for i in range(N)]), Q)
+        r = _back(R, w, active)
+        pos = active & (r > 0)
+        ratio = jnp.where(pos, s.u / jnp.where(pos, r, 1.0), jnp.inf)
+        k = jnp.argmin(ratio).astype(jnp.int32)
+        t1 = ratio[k]
+        dd = _dot(d, d)
+        indep = jnp.sqrt(dd) > dual_qp.DEP_FACTOR * eps
+        s_p = jnp.sum(jnp.where(idx == p, sv, 0.0))
+        t2 = jnp.where(indep, s_p / jnp.where(indep, dd, 1.0), jnp.inf)
+        t = jnp.minimum(t1, t2)
+        finite = jnp.isfinite(t)
+        t0 = jnp.where(finite, t, 0.0)
+        z = jnp.where(indep, s.z - t0 * d, s.z)
+        u = jnp.where(active, s.u - t0 * r, 0.0)
+        u_p = u_p + t0
+        full = t2 <= t1
+        free = jnp.argmax(~active).astype(jnp.int32)
+        slots_full = jnp.where(slot_idx == free, p, s.slots)
+        u_full = jnp.where(slot_idx == free, u_p, u)
+        slots_part = jnp.where(slot_idx == k, -1, s.slots)
+        u_part = jnp.where(slot_idx == k, 0.0, u)
+        step = SearchState(z, jnp.where(full, slots_full, slots_part).astype(jnp.int32), jnp.where(full, u_full, u_part),
+                           jnp.where(full, -1, p).astype(jnp.int32), jnp.where(full, 0.0, u_p), s.it + 1,
+                           jnp.zeros((), jnp.int32), jnp.zeros_like(s.skip))
+        # Both steps infinite: n_p is a non-positive combination of the active normals, so the
+        # active constraints imply it and its violation is round-off: set it aside.
+        implied = s._replace(p=jnp.asarray(-1, jnp.int32), u_p=jnp.zeros((), dt), it=s.it + 1,
+                             skip=s.skip | (idx == p))
+        step = jax.tree.map(lambda a, b: jnp.where(finite, a, b), step, implied)
+        stop = s._replace(status=jnp.where(none_left, 1, 2).astype(jnp.int32))
+        return jax.tree.map(lambda a, b: jnp.where(none_left | cut, a, b), stop, step)
+
+    _, v0, tau0 = _violations(qd, cons, z_u)
+    feasible = ~jnp.any(cons.valid & (v0 > tau0))
+    init = SearchState(z_u, -jnp.ones((N,), jnp.int32), jnp.zeros((N,), dt), jnp.asarray(-1, jnp.int32),
+                       jnp.zeros((), dt), jnp.asarray(0, jnp.int32), jnp.where(feasible, 1, 0).astype(jnp.int32),
+                       jnp.zeros((2 * P,), bool))
     return jax.lax.while_loop(cond, body, init)
 
 
-def _kkt(qd: QPData, eta_u, l, h, side):
-    """``(eta, lambda)`` of the equality-constrained problem on the working set ``side``."""
-    active = side != 0
-    b = jnp.where(side > 0, h, jnp.where(side < 0, l, 0.0))
-    lam = _masked_solve(qd.H, qd.G @ eta_u - b, active)
-    return eta_u - qd.W @ lam, lam
+def _polish(qd: QPData, z_u, l, h, slots):
+    """Projection of ``z_u`` onto the affine hull of the active slots (differentiable)."""
+    cons = _constraints(qd, l, h)
+    N = z_u.shape[0]
+    active = slots >= 0
+    Q, R = _qr(_slot_normals(qd, cons, slots), active)
+    P2 = cons.b.shape[0]
+    j = jnp.where(active, slots, 0)
+    bs = jnp.sum(jnp.where(j[:, None] == jnp.arange(P2, dtype=jnp.int32)[None, :], cons.b[None, :], 0.0), axis=1)
+    y = _forward_t(R, jnp.where(active, bs, 0.0), active)
+    return z_u - _combine(jnp.stack([_dot(Q[i], z_u) for i in range(N)]), Q) + _combine(y, Q)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
-def _eta(qd: QPData, eta_u, l, h, max_iter: int):
-    return _active_set(qd, eta_u, l, h, max_iter).eta
+def _z(qd: QPData, z_u, l, h, max_iter: int):
+    """``(z, status)``: the polished optimum and the search's status (1 optimal, 2 cut off) as a
+    float, which carries a zero tangent."""
+    s = _search(qd, z_u, l, h, max_iter)
+    return _polish(qd, z_u, l, h, s.slots), s.status.astype(z_u.dtype)
 
 
-@_eta.defjvp
-def _eta_jvp(max_iter, primals, tangents):
-    # Implicit differentiation of the KKT conditions on the active set the search found:
-    # the derivative of the closed-form solution with the working set held fixed. Only
-    # this rule pays for the extra solve; the forward pass returns the search's iterate.
-    qd, eta_u, l, h = primals
-    s = _active_set(qd, eta_u, l, h, max_iter)
-    (_, _), (d_eta, _) = jax.jvp(lambda *a: _kkt(*a, s.side), primals, tangents)
-    return s.eta, jnp.where(s.done, d_eta, jnp.zeros_like(d_eta))
+@_z.defjvp
+def _z_jvp(max_iter, primals, tangents):
+    s = _search(*map(jax.lax.stop_gradient, primals), max_iter)
+    z, dz = jax.jvp(lambda *a: _polish(*a, s.slots), primals, tangents)
+    status = s.status.astype(z.dtype)
+    return (z, status), (jnp.where(s.done, dz, jnp.zeros_like(dz)), jnp.zeros_like(status))
 
 
-def solve_eta(qd: QPData, eta_u, l, h, max_iter: int):
-    """Constrained optimum ``eta``, differentiable (forward and reverse mode).
+def solve(qd: QPData, z_u, l, h, max_iter: int):
+    """Constrained optimum ``z`` (differentiable) and the search's final state (no gradient).
 
-    Returns ``(eta, state, lambda)``; ``state`` (working set ``side``, ``done``,
-    iteration count) and the multipliers are for tests and diagnostics and carry no
-    gradient.
+    ``eta = T z``; the multipliers of the normalised constraints are in ``state.u``.
     """
-    eta = _eta(qd, eta_u, l, h, max_iter)
-    sg = jax.lax.stop_gradient
-    s = _active_set(*map(sg, (qd, eta_u, l, h)), max_iter)
-    _, lam = _kkt(*map(sg, (qd, eta_u, l, h)), s.side)
-    return eta, s, lam
+    z, _ = _z(qd, z_u, l, h, max_iter)
+    s = _search(*map(jax.lax.stop_gradient, (qd, z_u, l, h)), max_iter)
+    return z, s
 
 
 def constrained_du(design, static, xs, u_prev):
-    """``du(k) = L(0)^T eta`` for the constrained optimum ``eta`` at state ``xs`` (a tuple)."""
+    """``(du, cut)``: ``du(k)`` of the constrained optimum at state ``xs`` (a tuple), and whether
+    the search stopped at its iteration limit (always False for ``n_constrained = 1``)."""
     lo, hi = du_bounds(static, u_prev)
     if static.n_constrained == 1:
         # Amplitude and rate bounds both act on L(0)^T eta: the clip is the exact optimum.
         du_unc = -dot(design.K_mpc, xs)
-        return jnp.clip(du_unc, lo, hi)
+        return jnp.clip(jnp.where(jnp.isfinite(du_unc), du_unc, 0.0), lo, hi), jnp.zeros((), bool)
     qd = design.qp
-    eta_u = -jnp.stack(matvec(design.K_eta, xs))
-    l, h = row_bounds(static, u_prev, eta_u.dtype)
-    eta = _eta(qd, eta_u, l, h, default_iterations(static))
-    du = design.L0 @ eta
-    # Safeguard: hold the input if anything went non-finite, and never leave the limits.
-    return jnp.clip(jnp.where(jnp.isfinite(du), du, 0.0), lo, hi)
+    z_u = -jnp.stack(matvec(qd.Kz, xs))
+    l, h = row_bounds(static, u_prev, z_u.dtype)
+    z, status = _z(qd, z_u, l, h, default_iterations(static))
+    du = _dot(qd.c, z)
+    # Safeguard: hold the input if anything went non-finite, and never leave the first sample's interval.
+    return jnp.clip(jnp.where(jnp.isfinite(du), du, 0.0), lo, hi), status != 1

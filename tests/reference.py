@@ -119,3 +119,49 @@ def perturbed_plant_numpy(Ap, Bp, Cp, u_seq, *, gain=1.0, gain_extend=1.0, gain_
             xp = rest(u)
             c = min(max(y_next, 0.0), stroke_mm) - float(Cv @ xp)
     return np.array(ys)
+
+
+def enumerate_qp(Om, q, G, l, h, feas_tol=1e-9):
+    """Brute force: the minimum of ``1/2 x'Om x + q'x`` over ``l <= G x <= h`` by enumerating every
+    active set of at most ``N`` rows, each at its lower or upper bound.
+
+    For each set ``S`` (with sides) the equality-constrained optimum is solved in closed form;
+    among those feasible (to ``feas_tol``) the one with the least cost is returned as
+    ``(x, cost)``. The optimum is one of them: it minimises the cost on the affine set of a
+    linearly independent subset of its active rows whose normals span its gradient.
+    Singular sets (relative determinant below 1e-12) are skipped.
+    """
+    import itertools
+
+    N, P = Om.shape[0], G.shape[0]
+    x_u = -np.linalg.solve(Om, q)
+    W = np.linalg.solve(Om, G.T)
+    H = G @ W
+    Gxu = G @ x_u
+    cost = lambda x: 0.5 * np.einsum("...i,ij,...j->...", x, Om, x) + x @ q  # noqa: E731
+    if np.all(Gxu <= h + feas_tol) and np.all(Gxu >= l - feas_tol):
+        return x_u, float(cost(x_u))
+    best = (None, np.inf)
+    for k in range(1, min(N, P) + 1):
+        combos = np.array(list(itertools.combinations(range(P), k)), dtype=np.int64)
+        sides = np.array(list(itertools.product((1, -1), repeat=k)), dtype=np.int64)
+        S = np.repeat(combos, len(sides), axis=0)
+        sg = np.tile(sides, (len(combos), 1))
+        b = np.where(sg > 0, h[S], l[S])
+        ok = np.all(np.isfinite(b), axis=1)
+        S, b = S[ok], b[ok]
+        HS = H[S[:, :, None], S[:, None, :]]
+        good = np.linalg.det(HS) > 1e-12 * np.prod(np.diagonal(HS, axis1=1, axis2=2), axis=1)
+        S, b, HS = S[good], b[good], HS[good]
+        if not len(S):
+            continue
+        lam = np.linalg.solve(HS, (Gxu[S] - b)[..., None])[..., 0]
+        x = x_u[None] - np.einsum("nkp,nk->np", W.T[S], lam)
+        g = x @ G.T
+        feas = np.all(g <= h + feas_tol, axis=1) & np.all(g >= l - feas_tol, axis=1)
+        if feas.any():
+            f = cost(x[feas])
+            i = int(np.argmin(f))
+            if f[i] < best[1]:
+                best = (x[feas][i], float(f[i]))
+    return best

@@ -1,7 +1,12 @@
-"""The in-loop QP of eq. (26): against piqp, KKT conditions, gradients, the safeguard,
-and the real-time controller against the JAX loop."""
+"""The in-loop QP of eq. (26): exact on hostile instances (against brute-force enumeration),
+the same at every batch size, the same in JAX, NumPy, the real-time controller and the C;
+KKT conditions, gradients, the safeguard, and the real-time controller against the JAX loop."""
 
+import concurrent.futures
+import ctypes
 import functools
+import json
+import multiprocessing
 import subprocess
 import sys
 
@@ -15,125 +20,313 @@ from hypothesis import given, settings
 from jax.test_util import check_grads
 
 import ngmpc_jax as ng
-from ngmpc_jax import qp
+from ngmpc_jax import codegen, dual_qp, qp
 from ngmpc_jax.realtime import PIQP_SETTINGS, RealtimeController, simulate_plant_loop, valve_duties
 
-from .conftest import PAPER
+from . import reference
+from .conftest import PAPER, ROOT
+
+HARD = json.loads((ROOT / "tests" / "data" / "qp_hard_cases.json").read_text())["cases"]
+VIOLATION_TOL = 1e-9   # PWM counts (the issue's acceptance)
+GAP_TOL = 1e-9         # relative objective gap
+POLES = jnp.array([0.1, 0.2, 0.3, 0.4])
 
 
-def _designs(rng, n, static, plant):
-    alpha = rng.uniform(0.0, 0.9, n)
-    R = np.exp(rng.uniform(np.log(0.01), np.log(10.0), n))
-    params = ng.Params(k=jnp.zeros(n), e_max=jnp.full(n, 0.1), R=jnp.asarray(R), alpha=jnp.asarray(alpha),
-                       poles=jnp.tile(jnp.array([0.1, 0.2, 0.3, 0.4]), (n, 1)))
-    return jax.vmap(lambda p: ng.make_design(plant, p, static))(params)
+@functools.lru_cache(maxsize=None)
+def _plant():
+    return ng.plant_from_config(ng.load_config(PAPER).plant)
 
 
-def _instances(seed, n, static, plant):
-    """Random design parameters, states and u(k-1); about a third have active constraints."""
-    rng = np.random.default_rng(seed)
-    d = _designs(rng, n, static, plant)
-    xs = np.c_[rng.normal(0, 300, (n, 3)), rng.normal(0, 30, (n, 1))]
+def _static(N, m, du_min=None, du_max=None, Np=20):
+    return ng.Static(Np=Np, N=N, n_constrained=m, du_min=du_min, du_max=du_max)
+
+
+def _shape(static):
+    """The static settings that fix the program: the rate limits' values only enter the bounds
+    (computed in NumPy below), so every instance of one shape shares one compiled solver."""
+    return ng.Static(Np=static.Np, N=static.N, n_constrained=static.n_constrained,
+                     du_min=-1.0 if static.has_rate_limits else None, du_max=1.0 if static.has_rate_limits else None)
+
+
+def _designs(static, alpha, R):
+    n = len(alpha)
+    params = ng.Params(k=jnp.zeros(n), e_max=jnp.full(n, 0.1), R=jnp.asarray(R, jnp.float64),
+                       alpha=jnp.asarray(alpha, jnp.float64), poles=jnp.tile(POLES, (n, 1)))
+    return _design_fn(_shape(static))(params)
+
+
+@functools.lru_cache(maxsize=None)
+def _design_fn(shape):
+    plant = _plant()
+    return jax.jit(jax.vmap(lambda p: ng.make_design(plant, p, shape)))
+
+
+def _hostile(rng, n, static):
+    """alpha in [0, 0.99] (half of them below 0.05, where nearly parallel rows appear),
+    R log-uniform in [1e-3, 10], states of scale 1 to 1e4 (log-uniform), u(k-1) anywhere."""
+    alpha = np.where(rng.uniform(size=n) < 0.5, rng.uniform(0, 0.05, n), rng.uniform(0, 0.99, n))
+    R = np.exp(rng.uniform(np.log(1e-3), np.log(10.0), n))
+    scale = np.exp(rng.uniform(0.0, np.log(1e4), n))
+    xs = rng.normal(0, 1, (n, 4)) * scale[:, None]
     u_prev = rng.uniform(static.u_min, static.u_max, n)
-    eta_u = -np.einsum("bij,bj->bi", np.asarray(d.K_eta), xs)
-    return d, xs, u_prev, eta_u
+    return _designs(static, alpha, R), xs, u_prev
 
 
-def _solve_batch(static, d, eta_u, u_prev, dtype=jnp.float64):
-    def one(qd, eu, u):
-        l, h = qp.row_bounds(static, u, dtype)
-        eta, s, lam = qp.solve_eta(qd, eu, l, h, qp.default_iterations(static))
-        return eta, s.done, lam, s.side
+@functools.lru_cache(maxsize=None)
+def _solver(shape, dtype="float64"):
+    max_iter = qp.default_iterations(shape)
 
-    qd = jax.tree.map(lambda x: x.astype(dtype), d.qp)
-    return jax.jit(jax.vmap(one))(qd, jnp.asarray(eta_u, dtype), jnp.asarray(u_prev, dtype))
+    def one(qd, x, l, h):
+        z, s = qp.solve(qd, -(qd.Kz @ x), l, h, max_iter)
+        return qd.T @ z, z, s.status, s.it
 
-
-def _piqp(static, d, i, xs, u_prev):
-    """piqp's solution, and the same polished on piqp's own active set.
-
-    piqp is an interior-point method: it stops a little inside the active constraints
-    (about 1e-6 in eta on a few instances in 10,000, with a slightly higher objective).
-    Polishing, as OSQP does it, takes the active set from piqp's multipliers and
-    solves that KKT system with NumPy; it is independent of the code under test.
-    """
-    G = np.asarray(d.qp.G[i])
-    l, h = (np.asarray(x) for x in qp.row_bounds(static, u_prev, jnp.float64))
-    Gi = np.vstack([G[np.isfinite(h)], -G[np.isfinite(l)]])
-    hi = np.r_[h[np.isfinite(h)], -l[np.isfinite(l)]]
-    Om, f = np.asarray(d.Omega[i]), np.asarray(d.Psi[i]) @ xs
-    sol = qpsolvers.solve_problem(qpsolvers.Problem(Om, f, Gi, hi), solver="piqp", **PIQP_SETTINGS)
-    x, z = sol.x, sol.z
-    act = (z > 1e-7 * max(1.0, np.abs(z).max())) & (Gi @ x > hi - 1e-6 * (1.0 + np.abs(hi)))
-    polished = x
-    if act.any():
-        Ga = Gi[act]
-        n, k = Om.shape[0], Ga.shape[0]
-        K = np.block([[Om, Ga.T], [Ga, np.zeros((k, k))]])
-        sol_kkt = np.linalg.lstsq(K, np.r_[-f, hi[act]], rcond=None)[0]
-        xp, lam = sol_kkt[:n], sol_kkt[n:]
-        # keep the polished point only if it satisfies the KKT conditions
-        if np.all(Gi @ xp <= hi + 1e-9) and np.all(lam >= -1e-9 * (1.0 + np.abs(lam).max())):
-            polished = xp
-    return x, polished, Gi, hi
+    return jax.jit(jax.vmap(one))
 
 
-GROUPS = [  # (N, n_constrained, rate limits, instances): 10,000 in all
-    (3, 3, False, 3000),
-    (3, 5, True, 3000),
-    (4, 2, False, 2000),
-    (2, 4, True, 2000),
-]
+def _bounds(static, u_prev):
+    rows = [dual_qp.row_bounds(static.n_constrained, u, static.u_min, static.u_max, static.du_min, static.du_max)
+            for u in np.atleast_1d(u_prev)]
+    return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
 
 
-@pytest.mark.parametrize("N,m,rates,n", GROUPS)
-def test_active_set_agrees_with_piqp_on_random_instances(paper_design, N, m, rates, n):
-    plant = paper_design[0]
-    static = ng.Static(Np=20, N=N, n_constrained=m, du_min=-60.0 if rates else None, du_max=80.0 if rates else None)
-    d, xs, u_prev, eta_u = _instances(N * 100 + m, n, static, plant)
-    eta, done, _, side = _solve_batch(static, d, eta_u, u_prev)
-    eta = np.asarray(eta)
-    assert bool(np.all(done)), "the active-set search did not finish within its iteration limit"
-    n_active = n_raw_close = 0
-    for i in range(n):
-        raw, polished, Gi, hi = _piqp(static, d, i, xs[i], u_prev[i])
-        assert raw is not None
-        np.testing.assert_allclose(eta[i], polished, atol=1e-6, err_msg=f"instance {i}")
-        assert np.max(Gi @ eta[i] - hi) <= 1e-9
-        n_raw_close += bool(np.max(np.abs(eta[i] - raw)) <= 1e-6)
-        n_active += bool(np.any(np.asarray(side[i]) != 0))
-    assert n_active > n // 5, "too few instances exercise the constraints"
-    # raw piqp (no polishing) agrees to 1e-6 on all but a handful
-    assert n_raw_close >= 0.998 * n, f"raw piqp within 1e-6 on {n_raw_close} of {n}"
+def _solve(static, d, xs, u_prev, dtype="float64"):
+    dt = jnp.dtype(dtype)
+    qd = jax.tree.map(lambda a: a.astype(dt), d.qp)
+    l, h = _bounds(static, u_prev)
+    out = _solver(_shape(static), dtype)(qd, jnp.asarray(xs, dt), jnp.asarray(l, dt), jnp.asarray(h, dt))
+    return [np.asarray(a) for a in out] + [l, h]
 
 
-@pytest.mark.parametrize("rates", [False, True])
-def test_float32_accuracy_of_the_solver(paper_design, rates):
-    """float32 solves, as documented in docs/qp.md: relative to 1 + max|eta|, p99 below 1e-5;
-    a few near-degenerate instances in 1,000 end elsewhere, always finite and feasible."""
-    static = ng.Static(Np=20, N=3, n_constrained=5 if rates else 3,
-                       du_min=-60.0 if rates else None, du_max=80.0 if rates else None)
-    d, xs, u_prev, eta_u = _instances(7, 5000, static, paper_design[0])
-    e64 = np.asarray(_solve_batch(static, d, eta_u, u_prev)[0])
-    e32, done, _, _ = _solve_batch(static, d, eta_u, u_prev, jnp.float32)
-    e32, done = np.asarray(e32, dtype=np.float64), np.asarray(done)
-    assert np.all(np.isfinite(e32))
-    rel = np.max(np.abs(e32 - e64), axis=1) / (1.0 + np.max(np.abs(e64), axis=1))
-    assert np.quantile(rel, 0.99) < 1e-5
-    assert np.mean(done) >= 0.999
-    # near-degenerate instances (working-set Gram condition ~1e16) can end on another face
-    assert np.mean(rel > 1e-3) <= (0.003 if rates else 0.0005)
-    # the first sample (the applied input, clipped again by the safeguard) is within 1e-3
-    # counts everywhere; predicted future samples are within 0.1 counts except on a few
-    # near-degenerate instances (docs/qp.md)
-    bad_future = 0
-    for i in range(len(e32)):
-        l, h = (np.asarray(x) for x in qp.row_bounds(static, u_prev[i], jnp.float64))
-        g = np.asarray(d.qp.G[i]) @ e32[i]
-        assert l[0] - 1e-3 <= g[0] <= h[0] + 1e-3
-        bad_future += bool(np.any(g > h + 0.1) or np.any(g < l - 0.1))
-    assert bad_future <= (0.0005 * len(e32) if rates else 0)
+def _violation(G, eta, l, h):
+    g = G @ eta
+    with np.errstate(invalid="ignore"):
+        return float(max(np.max(np.where(np.isfinite(h), g - h, 0.0)), np.max(np.where(np.isfinite(l), l - g, 0.0)),
+                         0.0))
 
+
+def _cost(Om, q, x):
+    return 0.5 * x @ Om @ x + q @ x
+
+
+def _check(static, d, xs, u_prev, eta, status, l, h, idx=None):
+    """Violation and objective gap of every instance against the brute-force enumeration."""
+    bad = []
+    for i in range(len(xs)) if idx is None else idx:
+        Om, Psi, G = (np.asarray(a[i]) for a in (d.Omega, d.Psi, d.qp.G))
+        q = Psi @ xs[i]
+        x_ref, f_ref = reference.enumerate_qp(Om, q, G, l[i], h[i])
+        v = _violation(G, eta[i], l[i], h[i])
+        gap = (_cost(Om, q, eta[i]) - f_ref) / max(1.0, abs(f_ref))
+        if v > VIOLATION_TOL or gap > GAP_TOL or status[i] != 1:
+            bad.append((i, v, gap, int(status[i])))
+    return bad
+
+
+# Shapes of the default suite: enumeration stays cheap (C(P, N) 2^N below about 10^4).
+SHAPES = [(3, 7, None), (3, 20, None), (3, 8, (-40.0, 60.0)), (2, 20, (-25.0, 90.0)), (4, 6, None), (5, 7, None),
+          (3, 1, None), (2, 2, (-10.0, 10.0))]
+
+
+@pytest.mark.parametrize("N,m,rates", SHAPES)
+def test_exact_on_hostile_instances_against_enumeration(N, m, rates):
+    static = _static(N, m, *(rates or (None, None)))
+    rng = np.random.default_rng(1000 * N + m)
+    d, xs, u_prev = _hostile(rng, 150, static)
+    eta, _, status, _, l, h = _solve(static, d, xs, u_prev)
+    bad = _check(static, d, xs, u_prev, eta, status, l, h)
+    assert not bad, f"{len(bad)} of 150 instances off (index, violation, gap, status): {bad[:5]}"
+
+
+def _hard(case):
+    static = _static(case["N"], case["m"], case["du_min"], case["du_max"])
+    d = _designs(static, [case["alpha"]], [case["R"]])
+    return static, d, np.asarray([case["xs"]]), np.asarray([case["u_prev"]])
+
+
+@pytest.mark.parametrize("which", ["six shapes", pytest.param("all", marks=pytest.mark.slow)])
+def test_the_cases_the_primal_solver_got_wrong(which):
+    """Each of these violated a bound by more than 1e-9 (up to ~1e5 counts before the clip); the
+    NumPy specification of the algorithm (ngmpc_jax.dual_qp) lands on the same point. The default
+    suite takes the six shapes with the most cases (the case on record among them), CI's slow run all."""
+    groups = {}
+    for case in HARD:
+        groups.setdefault((case["N"], case["m"], case["du_min"] is not None), []).append(case)
+    if which != "all":
+        keep = sorted(groups, key=lambda g: (g != (3, 6, False), -len(groups[g])))[:6]
+        groups = {g: groups[g] for g in keep}
+    for (N, m, rates), cases in groups.items():
+        shape = _shape(_static(N, m, -1.0 if rates else None, 1.0 if rates else None))
+        d = _designs(shape, [c["alpha"] for c in cases], [c["R"] for c in cases])
+        xs = np.array([c["xs"] for c in cases])
+        u_prev = np.array([c["u_prev"] for c in cases])
+        rows = [dual_qp.row_bounds(m, c["u_prev"], -255.0, 255.0, c["du_min"], c["du_max"]) for c in cases]
+        l, h = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+        out = _solver(shape)(d.qp, jnp.asarray(xs), jnp.asarray(l), jnp.asarray(h))
+        eta, z, status = (np.asarray(a) for a in out[:3])
+        bad = _check(shape, d, xs, u_prev, eta, status, l, h)
+        assert not bad, [(cases[b[0]]["name"], b[1:]) for b in bad]
+        for i, c in enumerate(cases):
+            facts = dual_qp.prepare(*(np.asarray(a[i]) for a in (d.Omega, d.Psi, d.qp.G, d.L0)))
+            z_np, _, _, done, _ = dual_qp.solve(facts, -facts["Kz"] @ xs[i], l[i], h[i], qp.default_iterations(shape))
+            assert done, c["name"]
+            np.testing.assert_allclose(z_np, z[i], rtol=0, atol=1e-10 * (1 + np.abs(z[i]).max()), err_msg=c["name"])
+
+
+def _rt_du(static, d, x, u_prev, solver):
+    """The real-time controller's du at state ``x`` (one step from a set observer state)."""
+    gains = {k: np.asarray(getattr(d, k)[0]) for k in ("A", "B", "L0", "Omega", "Psi", "K_obs", "M", "Mdu")}
+    ctl = RealtimeController(gains, k=0.0, e_max=0.1, u_min=static.u_min, u_max=static.u_max, du_min=static.du_min,
+                             du_max=static.du_max, solver=solver)
+    ctl.xhat = np.asarray(x, np.float64).copy()
+    ctl.u_prev = float(u_prev)
+    r = 0.0  # k = 0: xs = [dxhat; yhat - r] = x with r = 0
+    u = ctl.step(float(x[-1]) + 0.0, r)  # y = yhat: no innovation needed, du does not depend on y
+    return u - float(u_prev), ctl
+
+
+class _CQP:
+    """The generated C's QP (ngmpc_controller.c with -DNGMPC_EXPOSE_QP) for one design."""
+
+    def __init__(self, folder, static, d):
+        i = 0
+        doc = {"sha256": "test", "sample_time_s": 0.01,
+               "augmented": {"A": np.asarray(d.A[i]).tolist(), "B": np.asarray(d.B[i]).reshape(-1).tolist()},
+               "observer": {"K_obs": np.asarray(d.K_obs[i]).tolist()},
+               "laguerre": {"N": static.N},
+               "nonlinear_gain": {"k": 0.0, "e_max": 0.1},
+               "safety": {"y_min_mm": -200.0, "y_max_mm": 400.0, "r_min_mm": 0.0, "r_max_mm": 200.0},
+               "mpc": {"n_constrained": static.n_constrained, "u_min": static.u_min, "u_max": static.u_max,
+                       "du_min": static.du_min, "du_max": static.du_max, "K_mpc": np.asarray(d.K_mpc[i]).tolist(),
+                       "qp": {"G": np.asarray(d.qp.G[i]).tolist(), "Kz": np.asarray(d.qp.Kz[i]).tolist(),
+                              "Ghat": np.asarray(d.qp.Ghat[i]).tolist(), "nu": np.asarray(d.qp.nu[i]).tolist(),
+                              "c": np.asarray(d.qp.c[i]).tolist(), "max_iterations": qp.default_iterations(static),
+                              "tol_factor": dual_qp.TOL_FACTOR, "dep_factor": dual_qp.DEP_FACTOR}}}
+        for name, text in codegen.c_files(doc).items():
+            (folder / name).write_text(text)
+        lib = folder / "libqp.so"
+        subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-DNGMPC_EXPOSE_QP",
+                        "-fPIC", "-shared", "ngmpc_controller.c", "-o", str(lib), "-lm"], cwd=folder, check=True,
+                       capture_output=True)
+        self.lib = ctypes.CDLL(str(lib))
+        self.N, self.P = static.N, qp.n_rows(static)
+
+    def solve(self, z_u, l, h):
+        D = ctypes.c_double
+        z = (D * self.N)()
+        it = ctypes.c_int()
+        status = self.lib.ngmpc_qp_solve((D * self.N)(*z_u), (D * self.P)(*l), (D * self.P)(*h), z, ctypes.byref(it))
+        return np.array(z[:]), status, it.value
+
+
+def test_jax_numpy_realtime_and_c_agree_on_the_hard_cases(tmp_path):
+    for j, case in enumerate(HARD[::7]):
+        static, d, xs, u_prev = _hard(case)
+        eta, z, status, _, l, h = _solve(static, d, xs, u_prev)
+        du_jax = float(np.asarray(d.L0[0]) @ eta[0])
+        lo = max(static.u_min - u_prev[0], -np.inf if static.du_min is None else static.du_min)
+        hi = min(static.u_max - u_prev[0], np.inf if static.du_max is None else static.du_max)
+        du_jax = min(max(du_jax, lo), hi)
+        folder = tmp_path / f"c{j}"
+        folder.mkdir()
+        zc, st_c, _ = _CQP(folder, static, d).solve(-(np.asarray(d.qp.Kz[0]) @ xs[0]), l[0], h[0])
+        assert st_c == 1
+        np.testing.assert_allclose(zc, z[0], rtol=0, atol=1e-9 * (1 + np.abs(z[0]).max()))
+        for solver in ("piqp", "dual"):
+            du_rt, _ = _rt_du(static, d, xs[0], u_prev[0], solver)
+            assert abs(du_rt - du_jax) <= 1e-9 * (1 + abs(du_jax)), (case["name"], solver, du_rt, du_jax)
+
+
+def test_the_same_answer_at_every_batch_size():
+    """Bit for bit: the solver's arithmetic is written out so XLA cannot reorder it by batch size."""
+    static = _static(3, 9, -50.0, 70.0)
+    d, xs, u_prev = _hostile(np.random.default_rng(5), 2005, static)
+    full = _solve(static, d, xs, u_prev)[0]
+    sub = lambda n: _solve(static, jax.tree.map(lambda a: a[:n], d), xs[:n], u_prev[:n])[0]  # noqa: E731
+    for n in (8, 64):
+        assert np.array_equal(sub(n), full[:n]), n
+    for i in range(0, 40, 7):
+        one = _solve(static, jax.tree.map(lambda a: a[i:i + 1], d), xs[i:i + 1], u_prev[i:i + 1])[0]
+        assert np.array_equal(one[0], full[i]), i
+
+
+# ------------------------------------------------------------------------------------------
+# The acceptance run: 10^5 hostile instances (slow; CI runs it)
+# ------------------------------------------------------------------------------------------
+
+def _reference_row(args):
+    """Worker (NumPy only): the exact optimum's cost, by full enumeration where it is cheap, else by
+    enumeration over the rows piqp finds near-active, proven optimal by its feasibility on every row."""
+    Om, q, G, l, h, N = args
+    P = G.shape[0]
+    from math import comb
+    if sum(comb(P, k) * 2**k for k in range(1, N + 1)) <= 20000:
+        return reference.enumerate_qp(Om, q, G, l, h)[1], "full"
+    fh, fl = np.isfinite(h), np.isfinite(l)
+    sol = qpsolvers.solve_qp(Om, q, np.vstack([G[fh], -G[fl]]), np.r_[h[fh], -l[fl]], solver="piqp", **PIQP_SETTINGS)
+    g = G @ sol
+    near = (g >= h - 1e-5 * (1 + np.abs(h))) | (g <= l + 1e-5 * (1 + np.abs(l)))
+    x, f = reference.enumerate_qp(Om, q, G[near], l[near], h[near])
+    if x is None or _violation(G, x, l, h) > 1e-9:
+        return reference.enumerate_qp(Om, q, G, l, h)[1], "full"
+    return f, "restricted"
+
+
+@pytest.mark.slow
+def test_acceptance_1e5_hostile_instances():
+    """10^5 instances: alpha in [0, 0.99], R in [1e-3, 10], m from 1 to Np = 20, scale 1 to 1e4,
+    with and without rate limits, N in {2, 3}: no violation above 1e-9 counts and no objective gap
+    above 1e-9 (relative) against brute-force enumeration; the search never hits its limit."""
+    rng = np.random.default_rng(20261215)
+    total, rows, worst_v, worst_gap, max_it, kinds = 0, [], 0.0, -np.inf, 0, {"full": 0, "restricted": 0}
+    shapes = [(N, m, r) for N in (2, 3) for m in range(1, 21) for r in (False, True)]
+    per = 100_000 // len(shapes)
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
+        for N, m, rates in shapes:
+            du = (-float(rng.uniform(1, 100)), float(rng.uniform(1, 100))) if rates else (None, None)
+            static = _static(N, m, *du)
+            d, xs, u_prev = _hostile(rng, per, static)
+            eta, _, status, it, l, h = _solve(static, d, xs, u_prev)
+            assert np.all(status == 1), (N, m, rates)
+            max_it = max(max_it, int(it.max()))
+            Om, Psi, G = (np.asarray(a) for a in (d.Omega, d.Psi, d.qp.G))
+            q = np.einsum("bij,bj->bi", Psi, xs)
+            for i, (f_ref, kind) in enumerate(pool.map(_reference_row, [(Om[i], q[i], G[i], l[i], h[i], N)
+                                                                         for i in range(per)], chunksize=64)):
+                kinds[kind] += 1
+                v = _violation(G[i], eta[i], l[i], h[i])
+                gap = (_cost(Om[i], q[i], eta[i]) - f_ref) / max(1.0, abs(f_ref))
+                worst_v, worst_gap = max(worst_v, v), max(worst_gap, gap)
+                if v > VIOLATION_TOL or gap > GAP_TOL:
+                    rows.append((N, m, rates, i, v, gap))
+            total += per
+    print(f"\n{total} instances ({kinds['full']} fully enumerated, {kinds['restricted']} over piqp's near-active rows, "
+          f"proven feasible): worst violation {worst_v:.3g} counts, worst relative gap {worst_gap:.3g}, "
+          f"most iterations {max_it}")
+    assert total >= 99_000
+    assert not rows, f"{len(rows)} instances off: {rows[:5]}"
+
+
+@pytest.mark.slow
+def test_c_on_random_hostile_instances(tmp_path):
+    """500 random hostile instances (one design each, so one compile each) in the generated C."""
+    rng = np.random.default_rng(77)
+    for j in range(500):
+        N, m = int(rng.integers(2, 4)), int(rng.integers(2, 21))
+        du = (-float(rng.uniform(1, 100)), float(rng.uniform(1, 100))) if rng.uniform() < 0.5 else (None, None)
+        static = _static(N, m, *du)
+        d, xs, u_prev = _hostile(rng, 1, static)
+        _, z, status, _, l, h = _solve(static, d, xs, u_prev)
+        folder = tmp_path / f"c{j}"
+        folder.mkdir()
+        zc, st_c, _ = _CQP(folder, static, d).solve(-(np.asarray(d.qp.Kz[0]) @ xs[0]), l[0], h[0])
+        assert st_c == 1 and status[0] == 1
+        np.testing.assert_allclose(zc, z[0], rtol=0, atol=1e-9 * (1 + np.abs(z[0]).max()), err_msg=str(j))
+
+
+# ------------------------------------------------------------------------------------------
+# KKT conditions (property test), float32, gradients, the safeguard
+# ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
 def _jitted_instance(m: int, rates: bool):
@@ -141,57 +334,93 @@ def _jitted_instance(m: int, rates: bool):
 
     @jax.jit
     def solve(plant, alpha, R, xs, u_prev):
-        p = ng.Params(k=0.0, e_max=0.1, R=R, alpha=alpha, poles=jnp.array([0.1, 0.2, 0.3, 0.4]))
+        p = ng.Params(k=0.0, e_max=0.1, R=R, alpha=alpha, poles=POLES)
         d = ng.make_design(plant, p, static)
         l, h = qp.row_bounds(static, u_prev, jnp.float64)
-        eta, s, lam = qp.solve_eta(d.qp, -d.K_eta @ xs, l, h, qp.default_iterations(static))
-        return eta, s, lam, d, l, h
+        z, s = qp.solve(d.qp, -d.qp.Kz @ xs, l, h, qp.default_iterations(static))
+        return d.qp.T @ z, s, d, l, h
 
     return solve
 
 
-@settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 6), rates=st.booleans(), scale=st.floats(1.0, 2000.0))
-def test_kkt_conditions_and_feasibility(paper_design, seed, m, rates, scale):
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.sampled_from([2, 4, 7, 12]), rates=st.booleans(), scale=st.floats(1.0, 1e4),
+       small_alpha=st.booleans())
+def test_kkt_conditions_and_feasibility(seed, m, rates, scale, small_alpha):
     rng = np.random.default_rng(seed)
     xs = rng.normal(0, scale, 4)
-    eta, s, lam, d0, l, h = _jitted_instance(m, rates)(
-        paper_design[0], rng.uniform(0.0, 0.9), np.exp(rng.uniform(np.log(0.01), np.log(10.0))),
-        jnp.asarray(xs), rng.uniform(-255, 255))
-    eta, lam, side = np.asarray(eta), np.asarray(lam), np.asarray(s.side)
-    G, l, h = np.asarray(d0.qp.G), np.asarray(l), np.asarray(h)
-    Om, f = np.asarray(d0.Omega), np.asarray(d0.Psi) @ xs
-    assert bool(s.done)
-    tol = 1e-9 * (1 + np.abs(eta).max() + 255)
-    # primal feasibility
-    assert np.all(G @ eta <= h + tol) and np.all(G @ eta >= l - tol)
-    # stationarity: Omega eta + f + G^T lambda = 0
-    np.testing.assert_allclose(Om @ eta + f + G.T @ lam, 0.0, atol=1e-8 * (1 + np.abs(f).max()))
-    # dual feasibility and complementarity (lambda >= 0 on upper, <= 0 on lower, 0 if inactive)
-    assert np.all(side * lam >= -1e-8 * (1 + np.abs(lam).max()))
-    assert np.all(lam[side == 0] == 0)
-    np.testing.assert_allclose((G @ eta)[side > 0], h[side > 0], atol=tol)
-    np.testing.assert_allclose((G @ eta)[side < 0], l[side < 0], atol=tol)
+    alpha = rng.uniform(0.0, 0.05) if small_alpha else rng.uniform(0.0, 0.99)
+    eta, s, d0, l, h = _jitted_instance(m, rates)(_plant(), alpha, np.exp(rng.uniform(np.log(1e-3), np.log(10.0))),
+                                                 jnp.asarray(xs), rng.uniform(-255, 255))
+    _assert_kkt(np.asarray(eta), s, d0, np.asarray(l), np.asarray(h), xs)
 
 
-def test_gradients_through_the_qp_at_active_constraints(paper_design):
-    plant = paper_design[0]
+def _assert_kkt(eta, s, d0, l, h, xs):
+    G, Om, f = np.asarray(d0.qp.G), np.asarray(d0.Omega), np.asarray(d0.Psi) @ xs
+    assert int(s.status) == 1
+    assert _violation(G, eta, l, h) <= VIOLATION_TOL
+    # stationarity with the search's multipliers, mapped back from the normalised constraints
+    P = G.shape[0]
+    lam = np.zeros(P)
+    for slot, u in zip(np.asarray(s.slots), np.asarray(s.u)):
+        if slot >= 0:
+            row, sign = (slot, 1.0) if slot < P else (slot - P, -1.0)
+            lam[row] += sign * u / float(np.asarray(d0.qp.nu)[row])
+    assert np.all(np.asarray(s.u)[np.asarray(s.slots) >= 0] >= -1e-9 * (1 + np.abs(np.asarray(s.u)).max()))
+    np.testing.assert_allclose(Om @ eta + f + G.T @ lam, 0.0, atol=1e-7 * (1 + np.abs(f).max()))
+
+
+def test_kkt_on_the_case_on_record():
+    """Hypothesis seed 1375, m 6, no rate limits, scale 139: the old solver ended on {0, 1, 3}."""
+    case = HARD[0]
+    rng = np.random.default_rng(1375)
+    xs = rng.normal(0, 139.0, 4)
+    np.testing.assert_allclose(xs, case["xs"])
+    eta, s, d0, l, h = _jitted_instance(6, False)(_plant(), case["alpha"], case["R"], jnp.asarray(xs), case["u_prev"])
+    _assert_kkt(np.asarray(eta), s, d0, np.asarray(l), np.asarray(h), xs)
+
+
+@pytest.mark.parametrize("rates", [False, True])
+def test_float32_accuracy_of_the_solver(rates):
+    """float32 solves (the Monte Carlo's controller dtype) against float64, on the paper-like range
+    (alpha in [0, 0.9), R in [0.01, 10], states of scale 300), as documented in docs/qp.md."""
+    static = ng.Static(Np=20, N=3, n_constrained=5 if rates else 3,
+                       du_min=-60.0 if rates else None, du_max=80.0 if rates else None)
+    rng = np.random.default_rng(7)
+    n = 5000
+    d = _designs(static, rng.uniform(0.0, 0.9, n), np.exp(rng.uniform(np.log(0.01), np.log(10.0), n)))
+    xs = np.c_[rng.normal(0, 300, (n, 3)), rng.normal(0, 30, (n, 1))]
+    u_prev = rng.uniform(static.u_min, static.u_max, n)
+    e64, _, s64, _, l, h = _solve(static, d, xs, u_prev)
+    e32, _, s32, _, _, _ = _solve(static, d, xs, u_prev, "float32")
+    e32 = e32.astype(np.float64)
+    assert np.all(np.isfinite(e32)) and np.all(s64 == 1)
+    assert np.mean(s32 == 1) >= 0.999
+    rel = np.max(np.abs(e32 - e64), axis=1) / (1.0 + np.max(np.abs(e64), axis=1))
+    assert np.quantile(rel, 0.99) < 1e-5
+    assert np.mean(rel > 1e-3) <= 0.001
+    G = np.asarray(d.qp.G)
+    viol = np.array([_violation(G[i], e32[i], l[i], h[i]) for i in range(n)])
+    assert np.quantile(viol, 0.999) < 0.1   # counts
+
+
+def test_gradients_through_the_qp_at_active_constraints():
+    plant = _plant()
     static = ng.Static(Np=20, N=3, n_constrained=3)
     xs = jnp.array([120.0, 80.0, 40.0, -60.0])
 
     def du(R, alpha, u_prev, x0):
-        p = ng.Params(k=0.0, e_max=0.1, R=R, alpha=alpha, poles=jnp.array([0.1, 0.2, 0.3, 0.4]))
+        p = ng.Params(k=0.0, e_max=0.1, R=R, alpha=alpha, poles=POLES)
         d = ng.make_design(plant, p, static)
-        x = (x0, xs[1], xs[2], xs[3])
-        return qp.constrained_du(d, static, x, u_prev)
+        return qp.constrained_du(d, static, (x0, xs[1], xs[2], xs[3]), u_prev)[0]
 
+    du = jax.jit(du)
     args = (0.1, 0.1, 100.0, 120.0)
     # the instance has an active constraint that is not the first sample's (a genuine QP)
-    d = ng.make_design(plant, ng.Params(0.0, 0.1, 0.1, 0.1, jnp.array([0.1, 0.2, 0.3, 0.4])), static)
-    eta_u = -np.asarray(d.K_eta) @ np.asarray(xs)
+    d = ng.make_design(plant, ng.Params(0.0, 0.1, 0.1, 0.1, POLES), static)
     l, h = qp.row_bounds(static, 100.0, jnp.float64)
-    _, s, _ = qp.solve_eta(d.qp, jnp.asarray(eta_u), l, h, 20)
-    assert np.any(np.asarray(s.side) != 0)
+    _, s = qp.solve(d.qp, -d.qp.Kz @ xs, l, h, 20)
+    assert np.any(np.asarray(s.slots) >= 0)
     check_grads(du, args, order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-5)
 
 
@@ -216,30 +445,34 @@ def test_rollout_gradient_with_qp_matches_finite_differences(paper_cfg, paper_de
 
 def test_safeguard_keeps_u_in_limits_when_the_search_is_cut_short(paper_cfg, paper_design):
     plant = paper_design[0]
-    # one iteration: the search stops at its first feasible iterate on most constrained samples
+    # one iteration: the search stops before the optimum on most constrained samples
     static = ng.Static(Np=20, N=3, n_constrained=4, qp_iterations=1)
     res = ng.rollout(ng.params_from_config(paper_cfg), jnp.asarray([50.0, 150.0, 200.0]), plant, static=static,
                      steps=800, Ts=0.01, trajectories=True)
     assert float(jnp.max(jnp.abs(res.us))) <= 255.0
     # and the clip is the final word even if the solver's du were wrong
     d = paper_design[3]
-    du = qp.constrained_du(d, ng.Static(n_constrained=1), (0.0, 0.0, 0.0, -1e9), 250.0)
+    du, _ = qp.constrained_du(d, ng.Static(n_constrained=1), (0.0, 0.0, 0.0, -1e9), 250.0)
     assert float(du) == 5.0
 
 
+# ------------------------------------------------------------------------------------------
+# The real-time controller
+# ------------------------------------------------------------------------------------------
+
 @pytest.mark.parametrize("controller", ["cmpc", "ng-cmpc"])
-def test_realtime_engine_reproduces_jax_loop_n_constrained_3(controller):
+@pytest.mark.parametrize("m", [3, 12])
+def test_realtime_engine_reproduces_jax_loop(controller, m):
     from ngmpc_jax.experiment import simulate
 
-    cfg = ng.load_config(PAPER, ["mpc.n_constrained=3"])
+    cfg = ng.load_config(PAPER, [f"mpc.n_constrained={m}", "mpc.alpha=0.02"])
     a = simulate(cfg, controller=controller, trajectories=True, engine="jax")
     b = simulate(cfg, controller=controller, trajectories=True, engine="realtime")
     for ra, rb in zip(a["results"], b["results"]):
         assert ra["distance_mm"] == rb["distance_mm"]
+        np.testing.assert_allclose(ra["u_pwm"], rb["u_pwm"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(ra["y_mm"], rb["y_mm"], atol=1e-6)
         assert np.max(np.abs(rb["u_pwm"])) <= 255.0 and np.max(np.abs(ra["u_pwm"])) <= 255.0
-        for key in ("rise_time_s", "settling_time_s", "overshoot_pct"):
-            assert ra[key] == pytest.approx(rb[key], abs=1e-6)
 
 
 def test_realtime_solves_qp_only_when_a_constraint_binds(paper_cfg, paper_design):
