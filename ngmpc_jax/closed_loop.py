@@ -87,7 +87,8 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
         xp, cs, mc = carry
         y_rod = plants.output(pl, xp)
         y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
-        cs, (u, du) = controller_step(design, p, static, cs, y, r)
+        cs, out = controller_step(design, p, static, cs, y, r)
+        u, du = out.u, out.du
         xp = plants.step(pl, pert, pstatic, xp, u.astype(pdt))
         # Metrics are of the rod's true position, not of the noisy measurement.
         y_true = y_rod.astype(dtype)

@@ -1,8 +1,18 @@
 """The NG-CMPC law of eq. (30) with the observer of eq. (15), as an ``init``/``step`` pair.
 
-Loop semantics (followed exactly by the rollout, the real-time controller and
-the generated C). At sample ``k``, given the measurement ``y(k)`` (mm) and the
-reference ``r`` (mm):
+Loop semantics (followed exactly by the rollout, the real-time controller and the
+generated C; ``docs/gain-file.md`` states them for implementers). At sample ``k``, given
+the measurement ``y(k)`` (mm) and the reference ``r`` (mm):
+
+0. Input checks (the controller never emits a non-finite command or one outside its
+   limits, whatever it is fed):
+
+   * ``r`` not finite: the last valid reference is used (status ``R_INVALID``); a finite
+     ``r`` outside ``[r_min, r_max]`` is clamped to it (``R_CLAMPED``);
+   * ``y`` not finite or outside ``[y_min, y_max]`` (a sensor fault): the valves are shut,
+     ``u -> 0`` as fast as the rate limits allow, and the observer runs on its model
+     alone (no innovation) (``Y_INVALID``). Good samples resume normal control at once;
+     the observer state is never written with a non-finite number.
 
 1. ``e(k) = yhat(k) - r`` with ``yhat(k) = xhat(k)[-1]`` (the paper: "all the
    actual state variable x(k) will be replaced with the observed state");
@@ -10,11 +20,10 @@ reference ``r`` (mm):
 3. ``eta`` solves the constrained problem: minimise
    ``1/2 eta^T Omega eta + eta^T Psi xs`` subject to
    ``u_min <= u(k-1) + M eta <= u_max`` over ``n_constrained`` samples (eq. 26)
-   and, if set, ``du_min <= Mdu eta <= du_max``. With ``n_constrained = 1``
-   and no rate limits the solution is exact in closed form,
-   ``u(k) = clip(u(k-1) + du_unc, u_min, u_max)``;
-4. ``du(k) = L(0)^T eta``, ``u(k) = u(k-1) + du(k)`` (eqs. 23, 25), applied
-   over ``[k Ts, (k+1) Ts)``;
+   and, if set, ``du_min <= Mdu eta <= du_max`` (:mod:`ngmpc_jax.qp`); ``du = L(0)^T eta``;
+4. ``u(k) = clip(u(k-1) + du(k), u_min, u_max)`` (the clip only removes round-off: ``du``
+   already respects the first sample's interval) and ``du(k) = u(k) - u(k-1)`` where it
+   acted, applied over ``[k Ts, (k+1) Ts)`` (eqs. 23, 25);
 5. ``xhat(k+1) = A xhat(k) + B du(k) + K_obs (y(k) - C xhat(k))`` (eq. 15).
 
 CMPC is the same loop with ``k = 0`` (then ``k_nl = 1``).
@@ -29,25 +38,40 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from . import qp
+from ._soa import matvec
 from .design import Design, Params, Static
 from .nonlinear_gain import k_nl
-from .observer import observer_update
 
-__all__ = ["ControllerState", "controller_init", "controller_step", "scaled_state"]
+__all__ = ["ControllerState", "ControllerOutput", "controller_init", "controller_step", "scaled_state",
+           "Y_INVALID", "R_INVALID", "R_CLAMPED", "QP_CUT"]
+
+# Status bits of one sample (the same numbers in the real-time controller and the C).
+Y_INVALID = 1   # measurement not finite or outside [y_min, y_max]: valves shut, observer on its model
+R_INVALID = 2   # reference not finite: the last valid reference was used
+R_CLAMPED = 4   # reference outside [r_min, r_max]: clamped
+QP_CUT = 8      # the QP search stopped at its iteration limit (the command is still within limits)
 
 
 class ControllerState(NamedTuple):
     """Observer estimate ``xhat`` of ``[dxp; y]`` (a tuple of ``n+1`` scalars, see
-    :mod:`ngmpc_jax._soa`) and ``u_prev`` = u(k-1) in PWM counts."""
+    :mod:`ngmpc_jax._soa`), ``u_prev`` = u(k-1) in PWM counts and ``r_last``, the last
+    valid reference in mm."""
 
     xhat: tuple
     u_prev: object
+    r_last: object
+
+
+class ControllerOutput(NamedTuple):
+    u: object        # u(k), PWM counts
+    du: object       # du(k) = u(k) - u(k-1), as applied
+    status: object   # int32 bits (Y_INVALID, R_INVALID, R_CLAMPED, QP_CUT)
 
 
 def controller_init(n_aug: int, dtype=jnp.float64) -> ControllerState:
-    """Zero observer state and ``u(-1) = 0``."""
+    """Zero observer state, ``u(-1) = 0`` and a last valid reference of 0 mm."""
     z = jnp.zeros((), dtype)
-    return ControllerState(tuple(z for _ in range(n_aug)), z)
+    return ControllerState(tuple(z for _ in range(n_aug)), z, z)
 
 
 def scaled_state(xhat: tuple, r, k, e_max) -> tuple:
@@ -56,11 +80,24 @@ def scaled_state(xhat: tuple, r, k, e_max) -> tuple:
     return tuple(xhat[:-1]) + (k_nl(e, k, e_max) * e,)
 
 
-def controller_step(design: Design, params: Params, static: Static,
-                    state: ControllerState, y, r):
-    """One sample of the loop above. Returns ``(next_state, (u, du))``."""
-    xs = scaled_state(state.xhat, r, params.k, params.e_max)
-    du = qp.constrained_du(design, static, xs, state.u_prev)
-    u = state.u_prev + du
-    xhat = observer_update(design.A, design.B, design.K_obs, state.xhat, du, y)
-    return ControllerState(xhat, u), (u, du)
+def controller_step(design: Design, params: Params, static: Static, state: ControllerState, y, r):
+    """One sample of the loop above. Returns ``(next_state, ControllerOutput)``."""
+    r_ok = jnp.isfinite(r)
+    r_in = jnp.where(r_ok, r, state.r_last)
+    r_c = jnp.clip(r_in, static.r_min, static.r_max)
+    y_ok = jnp.isfinite(y) & (y >= static.y_min) & (y <= static.y_max)
+    xs = scaled_state(state.xhat, r_c, params.k, params.e_max)
+    du_law, cut = qp.constrained_du(design, static, xs, state.u_prev)
+    lo, hi = qp.du_bounds(static, state.u_prev)
+    du = jnp.where(y_ok, du_law, jnp.clip(-state.u_prev, lo, hi))  # a fault shuts the valves
+    u_raw = state.u_prev + du
+    u = jnp.clip(u_raw, static.u_min, static.u_max)
+    du = jnp.where(u == u_raw, du, u - state.u_prev)
+    innovation = jnp.where(y_ok, y - state.xhat[-1], jnp.zeros((), u.dtype))
+    Ax = matvec(design.A, state.xhat)
+    xhat = tuple(Ax[i] + design.B[i, 0] * du + design.K_obs[i] * innovation for i in range(len(state.xhat)))
+    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in xhat]))
+    xhat = tuple(jnp.where(finite, a, b) for a, b in zip(xhat, state.xhat))
+    status = (jnp.where(y_ok, 0, Y_INVALID) + jnp.where(r_ok, 0, R_INVALID)
+              + jnp.where(r_c == r_in, 0, R_CLAMPED) + jnp.where(cut & y_ok, QP_CUT, 0)).astype(jnp.int32)
+    return ControllerState(xhat, u, r_c), ControllerOutput(u, du, status)

@@ -22,6 +22,8 @@ from typing import Mapping
 
 import numpy as np
 
+from . import dual_qp
+
 
 def _import_qpsolvers():
     """Import qpsolvers without letting it pull in JAX.
@@ -47,26 +49,49 @@ def _import_qpsolvers():
 
 qpsolvers = _import_qpsolvers()
 
-__all__ = ["RealtimeController", "valve_duties", "PIQP_SETTINGS", "simulate_plant_loop"]
+__all__ = ["RealtimeController", "valve_duties", "PIQP_SETTINGS", "simulate_plant_loop", "Y_INVALID", "R_INVALID",
+           "R_CLAMPED", "QP_CUT"]
 
 # piqp's defaults stop at 1e-8 absolute / 1e-9 relative on residuals, which can leave eta
-# about 1e-4 from the optimum on this problem's scale; these make it agree with the exact
-# active-set solution to about 1e-7 (tests/test_qp.py).
+# about 1e-4 from the optimum on this problem's scale; with these it lands within about 1e-7,
+# and the polish (below) makes the answer exact.
 PIQP_SETTINGS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "eps_duality_gap_abs": 1e-12, "eps_duality_gap_rel": 1e-12}
+
+# Status bits of the last step, as ngmpc_jax.controller and the generated C define them.
+Y_INVALID, R_INVALID, R_CLAMPED, QP_CUT = 1, 2, 4, 8
 
 _GAIN_KEYS = ("A", "B", "L0", "Omega", "Psi", "K_obs", "M", "Mdu")
 
 
 class RealtimeController:
-    """NG-CMPC with observer, one sample per :meth:`step` call.
+    """NG-CMPC with observer, one sample per :meth:`step` call (loop semantics of
+    :mod:`ngmpc_jax.controller`, input checks included).
 
     ``gains`` holds ``A (n+1, n+1)``, ``B (n+1,)`` or ``(n+1, 1)``, ``L0 (N,)``,
     ``Omega (N, N)``, ``Psi (N, n+1)``, ``K_obs (n+1,)``, ``M (m, N)``,
     ``Mdu (m, N)``; the scalars are keyword arguments (PWM counts, mm).
+
+    ``solver``:
+
+    * ``"piqp"`` (default): the unconstrained optimum, and piqp (through qpsolvers)
+      whenever it violates a constraint; piqp's answer is then polished exactly: the
+      projection (:mod:`ngmpc_jax.dual_qp`) onto the constraints piqp found active, kept
+      once it satisfies every constraint. An implementation independent of the C's.
+    * ``"dual"``: the generated C's own path, with the C's numbers: ``K_mpc`` for
+      ``n_constrained = 1``, otherwise ``Kz``, ``Ghat``, ``nu``, ``c`` and the dual
+      active-set search of :mod:`ngmpc_jax.dual_qp`. ``qp`` (a dict of those arrays and
+      ``max_iterations``) gives the numbers; by default they are computed from ``gains``.
+
+    After each step, ``status`` holds the sample's status bits.
     """
 
     def __init__(self, gains: Mapping[str, object], *, k: float, e_max: float, u_min: float = -255.0,
-                 u_max: float = 255.0, du_min: float | None = None, du_max: float | None = None):
+                 u_max: float = 255.0, du_min: float | None = None, du_max: float | None = None,
+                 y_min: float = -math.inf, y_max: float = math.inf, r_min: float = -math.inf,
+                 r_max: float = math.inf, solver: str = "piqp", qp: Mapping[str, object] | None = None,
+                 K_mpc=None):
+        if solver not in ("piqp", "dual"):
+            raise ValueError(f"solver must be 'piqp' or 'dual', got {solver!r}")
         g = {key: np.array(gains[key], dtype=np.float64) for key in _GAIN_KEYS}
         self.A = g["A"]
         self.B = g["B"].reshape(-1)
@@ -77,105 +102,155 @@ class RealtimeController:
         self.M = g["M"].reshape(-1, self.L0.size)
         self.Mdu = g["Mdu"].reshape(-1, self.L0.size)
         self.K_eta = np.linalg.solve(self.Omega, self.Psi)
+        self.K_mpc = self.L0 @ self.K_eta if K_mpc is None else np.asarray(K_mpc, np.float64).reshape(-1)
         self.k = float(k)
         self.e_max = float(e_max)
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.du_min = -math.inf if du_min is None else float(du_min)
         self.du_max = math.inf if du_max is None else float(du_max)
         self.has_rate_limits = du_min is not None or du_max is not None
+        self.y_min, self.y_max, self.r_min, self.r_max = float(y_min), float(y_max), float(r_min), float(r_max)
+        self.solver = solver
         self.n_aug = self.A.shape[0]
+        self.m = len(self.M)
         self.qp_solves = 0
-        self._G, self._h_rate = self._constant_rows()
+        self._G = dual_qp.stack_rows(self.M, self.Mdu, self.has_rate_limits)
+        if qp is None:
+            qp = dict(dual_qp.prepare(self.Omega, self.Psi, self._G, self.L0))
+            qp["max_iterations"] = dual_qp.default_iterations(self.m, self.L0.size, self.has_rate_limits)
+        self._qp = {key: (np.asarray(v, np.float64) if key != "max_iterations" else int(v)) for key, v in qp.items()}
+        self.status = 0
         self.reset()
 
     @classmethod
-    def from_design(cls, design, params, static) -> "RealtimeController":
+    def from_design(cls, design, params, static, solver: str = "piqp") -> "RealtimeController":
         """From a :class:`ngmpc_jax.design.Design` (its arrays are read with ``np.asarray``)."""
         gains = {key: np.asarray(getattr(design, key)) for key in _GAIN_KEYS}
         return cls(gains, k=float(params.k), e_max=float(params.e_max), u_min=static.u_min,
-                   u_max=static.u_max, du_min=static.du_min, du_max=static.du_max)
+                   u_max=static.u_max, du_min=static.du_min, du_max=static.du_max, y_min=static.y_min,
+                   y_max=static.y_max, r_min=static.r_min, r_max=static.r_max, solver=solver)
 
     def reset(self) -> None:
-        """Zero observer state and ``u(-1) = 0``."""
+        """Zero observer state, ``u(-1) = 0`` and a last valid reference of 0 mm."""
         self.xhat = np.zeros(self.n_aug)
         self.u_prev = 0.0
+        self.r_last = 0.0
 
     # -- one sample ---------------------------------------------------------------------------
 
-    def _constant_rows(self):
-        """``G`` of ``G eta <= h`` (fixed) and the rate rows' part of ``h`` (fixed)."""
-        G = [self.M, -self.M]
-        h_rate = []
-        if self.has_rate_limits:
-            if math.isfinite(self.du_max):
-                G.append(self.Mdu)
-                h_rate.append(np.full(len(self.Mdu), self.du_max))
-            if math.isfinite(self.du_min):
-                G.append(-self.Mdu)
-                h_rate.append(np.full(len(self.Mdu), -self.du_min))
-        return np.vstack(G), np.concatenate(h_rate) if h_rate else np.zeros(0)
+    def _bounds(self):
+        return dual_qp.row_bounds(self.m, self.u_prev, self.u_min, self.u_max,
+                                  None if not self.has_rate_limits else self.du_min,
+                                  None if not self.has_rate_limits else self.du_max)
 
-    def _constraints(self):
-        """``G eta <= h`` for the current ``u(k-1)`` (only the amplitude bounds move)."""
-        m = len(self.M)
-        h = np.concatenate([np.full(m, self.u_max - self.u_prev), np.full(m, self.u_prev - self.u_min), self._h_rate])
-        return self._G, h
+    def _du_piqp(self, xs):
+        eta = -(self.K_eta @ xs)
+        l, h = self._bounds()
+        G = self._G
+        Geta = G @ eta
+        if np.all(Geta <= h) and np.all(Geta >= l):
+            return float(self.L0 @ eta), False
+        self.qp_solves += 1
+        fh, fl = np.isfinite(h), np.isfinite(l)
+        Gi = np.vstack([G[fh], -G[fl]])
+        hi = np.concatenate([h[fh], -l[fl]])
+        sol = qpsolvers.solve_qp(self.Omega, self.Psi @ xs, Gi, hi, solver="piqp", **PIQP_SETTINGS)
+        z, done = _polish(self._qp, G, -(self._qp["Kz"] @ xs), l, h, sol)
+        return float(self.L0 @ (self._qp["T"] @ z)), not done
+
+    def _du_dual(self, xs, lo, hi):
+        if self.m == 1:
+            du = float(-(self.K_mpc @ xs))
+            if not lo <= du <= hi:
+                self.qp_solves += 1
+            return du, False
+        q = self._qp
+        z_u = -(q["Kz"] @ xs)
+        l, h = self._bounds()
+        z, slots, _, done, _ = dual_qp.solve(q, z_u, l, h, q["max_iterations"])
+        if np.any(slots >= 0):
+            self.qp_solves += 1
+        return float(q["c"] @ z), not done
 
     def step(self, y_mm: float, r_mm: float) -> float:
         """Measurement ``y(k)`` and reference ``r`` in mm -> valve command ``u(k)`` in PWM counts."""
+        y, r = float(y_mm), float(r_mm)
+        status = 0
+        if math.isfinite(r):
+            r_c = min(max(r, self.r_min), self.r_max)
+        else:
+            r_c = min(max(self.r_last, self.r_min), self.r_max)
+            status |= R_INVALID
+        if r_c != (r if math.isfinite(r) else self.r_last):
+            status |= R_CLAMPED
+        y_ok = math.isfinite(y) and self.y_min <= y <= self.y_max
         xh = self.xhat
-        e = xh[-1] - r_mm
-        g = math.cosh(self.k * min(max(e, -self.e_max), self.e_max))
-        xs = xh.copy()
-        xs[-1] = g * e
-        eta = -(self.K_eta @ xs)
-        G, h = self._constraints()
-        if np.any(G @ eta > h):
-            self.qp_solves += 1
-            q = self.Psi @ xs
-            sol = qpsolvers.solve_qp(self.Omega, q, G, h, solver="piqp", **PIQP_SETTINGS)
-            if sol is not None:
-                eta = _polish(self.Omega, q, G, h, sol)
-            else:  # never expected (eta = 0 is feasible); fall back to holding u
-                eta = np.zeros_like(eta)
-        du = float(self.L0 @ eta)
-        # Safeguard: u inside [u_min, u_max] and du inside the rate window, whatever the solver returned.
         lo = max(self.u_min - self.u_prev, self.du_min)
         hi = min(self.u_max - self.u_prev, self.du_max)
+        if y_ok:
+            e = xh[-1] - r_c
+            g = math.cosh(self.k * min(max(e, -self.e_max), self.e_max))
+            xs = xh.copy()
+            xs[-1] = g * e
+            du, cut = self._du_piqp(xs) if self.solver == "piqp" else self._du_dual(xs, lo, hi)
+            if cut:
+                status |= QP_CUT
+            if not math.isfinite(du):
+                du = 0.0
+            innovation = y - xh[-1]
+        else:
+            status |= Y_INVALID
+            du = -self.u_prev  # a fault shuts the valves, as fast as the rate limits allow
+            innovation = 0.0
         du = min(max(du, lo), hi)
-        u = self.u_prev + du
-        self.xhat = self.A @ xh + self.B * du + self.K_obs * (y_mm - xh[-1])
+        u_raw = self.u_prev + du
+        u = min(max(u_raw, self.u_min), self.u_max)
+        if u != u_raw:
+            du = u - self.u_prev
+        xn = self.A @ xh + self.B * du + self.K_obs * innovation
+        if np.all(np.isfinite(xn)):
+            self.xhat = xn
         self.u_prev = u
+        self.r_last = r_c
+        self.status = status
         return u
 
 
-def _polish(Omega, q, G, h, eta):
-    """Exact solution on the active set piqp found (solution polishing, as OSQP does).
+def _polish(facts, G, z_u, l, h, eta_piqp):
+    """The exact optimum from piqp's answer: the projection onto the constraints it found active.
 
-    The rows within ``1e-7 (1 + |h|)`` of their bound are taken as active and the KKT
-    system ``[Omega G_A^T; G_A 0] [eta; lam] = [-q; h_A]`` is solved directly. The polished
-    point is kept only if it is feasible and its multipliers are non-negative (then it is
-    the exact optimum, to round-off); otherwise piqp's own solution stands. Interior-point
-    solvers stop near the optimum (about 1e-8 in ``u`` here); polishing makes the
-    real-time controller agree with the JAX loop and the generated C to round-off.
+    Interior-point solvers stop near the optimum (about 1e-8 in ``u`` here, with the
+    near-active constraints not exactly at their bounds). The rows within ``1e-6 (1 + |bound|)``
+    of a bound at piqp's point are taken as candidates, the projection onto them alone is
+    computed exactly (:func:`ngmpc_jax.dual_qp.solve`), and kept once it satisfies every other
+    row (then it is the optimum of the whole problem: the candidate set's feasible region
+    contains the whole problem's); rows it violates join the candidates. Without a piqp answer, all
+    rows are candidates. Returns ``(z, done)``.
     """
-    act = np.nonzero(G @ eta >= h - 1e-7 * (1.0 + np.abs(h)))[0]
-    if act.size == 0 or act.size > eta.size:
-        return eta
-    Ga = G[act]
-    n = eta.size
-    K = np.zeros((n + act.size, n + act.size))
-    K[:n, :n] = Omega
-    K[:n, n:] = Ga.T
-    K[n:, :n] = Ga
-    try:
-        z = np.linalg.solve(K, np.concatenate([-q, h[act]]))
-    except np.linalg.LinAlgError:
-        return eta
-    cand, lam = z[:n], z[n:]
-    if np.all(lam >= -1e-9 * (1.0 + np.max(np.abs(lam)))) and np.all(G @ cand <= h + 1e-9 * (1.0 + np.abs(h))):
-        return cand
-    return eta
+    Ghat, nu = facts["Ghat"], facts["nu"]
+    P = len(nu)
+    if eta_piqp is None:
+        cand = np.ones(P, bool)
+    else:
+        g = G @ eta_piqp
+        tol = 1e-6 * (1.0 + np.abs(np.where(np.isfinite(h), h, 0.0)) + np.abs(np.where(np.isfinite(l), l, 0.0)))
+        cand = (g >= h - tol) | (g <= l + tol)
+    eps = np.finfo(np.float64).eps
+    for _ in range(P + 1):
+        sub = {"Ghat": Ghat[cand], "nu": nu[cand]}
+        z, _, _, done, _ = dual_qp.solve(sub, z_u, l[cand], h[cand], dual_qp.default_iterations(P, len(z_u), False))
+        Gz = Ghat @ z
+        mag = np.abs(Ghat) @ np.abs(z)
+        with np.errstate(invalid="ignore"):
+            v_up = nu * Gz - h
+            v_lo = l - nu * Gz
+        tau = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(h), h, 0.0)))
+        tau_l = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(l), l, 0.0)))
+        viol = (nu > 0) & (((v_up > tau) & np.isfinite(h)) | ((v_lo > tau_l) & np.isfinite(l))) & ~cand
+        if not viol.any():
+            return z, done
+        cand = cand | viol
+    return z, False
 
 
 def valve_duties(u_pwm: float, u_max: float = 255.0) -> tuple[int, int]:
