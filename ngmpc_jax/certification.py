@@ -34,6 +34,7 @@ def certify(cfg: Config, p: Params) -> dict:
     lim = 1.0 - t.spectral_radius_margin
     ok_rho = rho <= lim
     ok_knl = (1.0 + t.knl_margin) * knl < bound
-    return {"spectral_radius": rho, "spectral_radius_limit": lim, "spectral_radius_ok": bool(ok_rho),
+    return {"spectral_radius": rho, "spectral_radius_limit": lim, "spectral_radius_margin": t.spectral_radius_margin,
+            "spectral_radius_ok": bool(ok_rho),
             "k_nl_at_e_max": knl, "knl_stability_bound": bound, "knl_margin": t.knl_margin,
             "k_nl_ok": bool(ok_knl), "certified": bool(ok_rho and ok_knl)}

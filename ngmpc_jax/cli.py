@@ -78,11 +78,13 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
     _add_common(p)
     p.add_argument("--out", metavar="DIR", required=True,
-                   help="write gains.json, ngmpc_controller.h/.c and ngmpc_gains.m")
+                   help="write gains.json, ngmpc_controller.h/.c, ngmpc_gains.h/.inc and ngmpc_gains.m")
     p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false")
     p.add_argument("--montecarlo", type=int, default=0, metavar="N",
                    help="run N perturbed scenarios first and record the failure rate (default: none)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo)")
+    p.add_argument("--sign", metavar="KEY", help="sign gains.json with HMAC-SHA256 under the key in this file "
+                   "(at least 32 bytes; ngmpc verify --key KEY then requires it)")
 
     p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
     _add_common(p)
@@ -102,20 +104,22 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
+    p.add_argument("--key", metavar="KEY", help="require a valid HMAC-SHA256 signature under the key in this file")
     return parser
 
 
 def _cmd_export(args, cfg) -> None:
     from . import __version__
-    from .codegen import c_header, c_source, matlab_script
+    from .codegen import c_files, matlab_script
     from .config import ConfigError
     from .design import params_from_config
     from .export import gain_document
-    from .gainfile import check_document, dumps
+    from .gainfile import check_document, dumps, loads, read_key, sign
     from .io import atomic_dir
 
     if args.montecarlo < 0:
         raise ConfigError(f"--montecarlo must be >= 0, got {args.montecarlo}")
+    key = read_key(args.sign) if args.sign else None
     params = params_from_config(cfg)
     mc = None
     if args.montecarlo:
@@ -124,21 +128,26 @@ def _cmd_export(args, cfg) -> None:
         res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=False)
         mc = summarise(res, controller="ng-cmpc", config=cfg.source, package_version=__version__)
     doc = gain_document(cfg, params, force=args.force, montecarlo=mc, version=__version__)
+    if key is not None:
+        doc = sign(doc, key)
     text = dumps(doc)
-    doc = json.loads(text)
+    doc = loads(text)
     if doc["certification"]["certified"]:
-        check_document(doc, text)  # what verify will check, before anything is written
+        check_document(doc, text, key=key)  # what verify will check, before anything is written
     with atomic_dir(args.out) as tmp:
         (tmp / "gains.json").write_text(text)
-        (tmp / "ngmpc_controller.h").write_text(c_header(doc))
-        (tmp / "ngmpc_controller.c").write_text(c_source(doc))
+        for name, body in c_files(doc).items():
+            (tmp / name).write_text(body)
         (tmp / "ngmpc_gains.m").write_text(matlab_script(doc))
-    c = doc["certification"]
+    c, tv = doc["certification"], doc["test_vectors"]
+    mc_note = "" if mc is None else (f"; Monte Carlo failure rate {100 * mc['failure_rate']:.2f} % over "
+                                     f"{mc['n_scenarios']} scenarios")
     print(f"exported {'certified' if c['certified'] else 'UNCERTIFIED (--force)'} gains (spectral radius "
-          f"{c['spectral_radius']:.4f}, k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.3f}; "
-          f"{len(doc['test_vectors']['u_pwm'])} test samples, {doc['test_vectors']['constrained_samples']} at a limit) "
-          f"to {args.out}/: gains.json (sha256 {doc['sha256'][:12]}...), ngmpc_controller.h, ngmpc_controller.c, "
-          "ngmpc_gains.m")
+          f"{c['spectral_radius']:.4f}, k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.3f}"
+          f"{mc_note}; {len(tv['u_pwm'])} test samples: {tv['saturated_samples']} at a limit, "
+          f"{tv['constrained_samples']} constrained, {tv['fault_samples']} sensor faults)"
+          f"{', signed' if key is not None else ''} to {args.out}/: gains.json (sha256 {doc['sha256'][:12]}...), "
+          "ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_gains.m")
 
 
 def _cmd_reproduce(args, cfg) -> None:
@@ -254,21 +263,27 @@ def _reproduce_report(cfg, rows, found, cal, cal_found, tuned) -> str:
     return "\n".join(L)
 
 
-def _verify(path: str) -> int:
+def _verify(path: str, key_path: str | None = None) -> int:
     import time
 
-    from .gainfile import GainFileError, load
+    from .gainfile import GainFileError, load, read_key
 
     t0 = time.perf_counter()
     try:
-        doc = load(path)
+        key = read_key(key_path) if key_path else None
+        doc = load(path, key=key)
     except GainFileError as exc:
         print(f"ngmpc verify: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     tv = doc["test_vectors"]
-    print(f"{path}: OK ({doc['schema']}, sha256 {doc['sha256'][:12]}..., certified, spectral radius "
-          f"{doc['certification']['spectral_radius']:.4f}; {len(tv['u_pwm'])} test samples replayed by the real-time "
-          f"controller to 1e-9) in {time.perf_counter() - t0:.2f} s")
+    signed = ("signature checked" if key is not None else
+              "signed, signature not checked (no --key)" if "signature" in doc else "not signed")
+    extra = (f", {tv['constrained_samples']} constrained, {tv['fault_samples']} sensor faults"
+             if "fault_samples" in tv else "")
+    print(f"{path}: OK ({doc['schema']}, sha256 {doc['sha256'][:12]}..., {signed}; every derived number "
+          f"recomputed; certified, spectral radius {doc['certification']['spectral_radius']:.4f}; {len(tv['u_pwm'])} "
+          f"test samples{extra} replayed by the C's algorithm and by the piqp controller to 1e-9) in "
+          f"{time.perf_counter() - t0:.2f} s")
     return 0
 
 
@@ -514,7 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     if args.command == "verify":  # a gain file, not a config; NumPy and piqp only
-        return _verify(args.file)
+        return _verify(args.file, args.key)
     from .hostdevices import use_host_devices
 
     use_host_devices()

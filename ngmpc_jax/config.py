@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from .limits import MIN_KNL_MARGIN, MIN_SPECTRAL_RADIUS_MARGIN
+
 __all__ = [
     "ConfigError",
     "Distribution",
@@ -49,6 +51,7 @@ __all__ = [
     "PIConfig",
     "PFCOConfig",
     "PhysicsPlantConfig",
+    "SafetyConfig",
     "GridConfig",
     "GridAxis",
     "TUNABLE",
@@ -345,6 +348,22 @@ class TuningConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """What the controller accepts (:mod:`ngmpc_jax.controller`), mm. ``None``: from the stroke.
+
+    A measurement outside ``[y_min_mm, y_max_mm]`` (default: one stroke beyond either end,
+    which no encoder on the rod can report) is a sensor fault: the valves shut and the
+    observer runs on its model until good samples return. A reference outside
+    ``[r_min_mm, r_max_mm]`` (default: the stroke) is clamped to it.
+    """
+
+    y_min_mm: float | None = None
+    y_max_mm: float | None = None
+    r_min_mm: float | None = None
+    r_max_mm: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     plant: PlantConfig
     mpc: MPCConfig
@@ -357,7 +376,15 @@ class Config:
     pi: PIConfig = PIConfig()
     pfc_o: PFCOConfig = PFCOConfig()
     physics_plant: PhysicsPlantConfig = PhysicsPlantConfig()
+    safety: SafetyConfig = SafetyConfig()
     source: str = "<dict>"
+
+    def safety_ranges(self) -> tuple[float, float, float, float]:
+        """``(y_min, y_max, r_min, r_max)`` in mm, the defaults filled in from ``plant.stroke_mm``."""
+        s, stroke = self.safety, self.plant.stroke_mm
+        pick = lambda v, d: d if v is None else v  # noqa: E731
+        return (pick(s.y_min_mm, -stroke), pick(s.y_max_mm, 2.0 * stroke), pick(s.r_min_mm, 0.0),
+                pick(s.r_max_mm, stroke))
 
     @property
     def steps(self) -> int:
@@ -377,6 +404,7 @@ _SECTIONS: dict[str, type] = {
     "pi": PIConfig,
     "pfc_o": PFCOConfig,
     "physics_plant": PhysicsPlantConfig,
+    "safety": SafetyConfig,
 }
 # Sections later issues add; accepted and kept verbatim so a config written for a
 # newer feature still loads for the commands that do not use it.
@@ -780,8 +808,10 @@ def _parse_tuning(raw: dict) -> TuningConfig:
         ("rel_tol", ">= 0", lambda x: x >= 0),
         ("cvar_beta", "in (0, 1)", lambda x: 0 < x < 1),
         ("smooth_max_tau", "> 0", lambda x: x > 0),
-        ("spectral_radius_margin", "in (0, 1)", lambda x: 0 < x < 1),
-        ("knl_margin", ">= 0", lambda x: x >= 0),
+        ("spectral_radius_margin", f"in [{MIN_SPECTRAL_RADIUS_MARGIN:g}, 1) (the certification floor; "
+         "ngmpc verify refuses less)", lambda x: MIN_SPECTRAL_RADIUS_MARGIN <= x < 1),
+        ("knl_margin", f"in [{MIN_KNL_MARGIN:g}, 10] (the certification floor; ngmpc verify refuses less)",
+         lambda x: MIN_KNL_MARGIN <= x <= 10),
     ):
         x = _number(f"tuning.{name}", s.get(name, getattr(d, name)))
         _check(ok(x), f"tuning.{name}", rule, x)
@@ -897,6 +927,24 @@ def _parse_physics_plant(raw: dict, plant: PlantConfig) -> PhysicsPlantConfig:
     return PhysicsPlantConfig(**kw)
 
 
+def _parse_safety(raw: dict, plant: PlantConfig, exp: ExperimentConfig) -> SafetyConfig:
+    s = _section(raw, "safety", required=False)
+    kw = {}
+    for key in ("y_min_mm", "y_max_mm", "r_min_mm", "r_max_mm"):
+        kw[key] = None if s.get(key) is None else _number(f"safety.{key}", s[key])
+    cfg = SafetyConfig(**kw)
+    y_lo, y_hi, r_lo, r_hi = Config(plant, MPCConfig(), ObserverConfig(()), NonlinearGainConfig(), exp,
+                                    safety=cfg).safety_ranges()
+    _check(y_lo < y_hi, "safety.y_min_mm", f"< safety.y_max_mm ({_fmt(y_hi)})", y_lo)
+    _check(r_lo < r_hi, "safety.r_min_mm", f"< safety.r_max_mm ({_fmt(r_hi)})", r_lo)
+    _check(y_lo <= r_lo and r_hi <= y_hi, "safety.r_min_mm",
+           f"and safety.r_max_mm inside the valid measurement range [{_fmt(y_lo)}, {_fmt(y_hi)}] mm", [r_lo, r_hi])
+    for i, d in enumerate(exp.distances_mm):
+        _check(r_lo <= d <= r_hi, f"experiment.distances_mm[{i}]",
+               f"inside the reference range [{_fmt(r_lo)}, {_fmt(r_hi)}] mm (safety.r_min_mm, safety.r_max_mm)", d)
+    return cfg
+
+
 def _check_families(plant: PlantConfig, pc: PerturbationsConfig) -> None:
     """A perturbation family that does not act on the simulated plant must stay at its nominal value."""
     other = PHYSICS_ONLY_FAMILIES if plant.kind == "arx" else LINEAR_ONLY_FAMILIES
@@ -925,7 +973,8 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
     cfg = Config(plant=plant, mpc=mpc, observer=observer, nonlinear_gain=gain,
                  experiment=exp, perturbations=_parse_perturbations(raw),
                  montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), pi=_parse_pi(raw),
-                 pfc_o=_parse_pfc_o(raw, plant), physics_plant=_parse_physics_plant(raw, plant), source=source)
+                 pfc_o=_parse_pfc_o(raw, plant), physics_plant=_parse_physics_plant(raw, plant),
+                 safety=_parse_safety(raw, plant, exp), source=source)
     _check_families(plant, cfg.perturbations)
     if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > cfg.experiment.duration_s:
         raise ConfigError(f"tuning.duration_s must be <= experiment.duration_s ({_fmt(cfg.experiment.duration_s)} s), "
@@ -1012,8 +1061,9 @@ def config_to_dict(cfg: Config) -> dict:
         if name == "tuning":
             out[name] = _tuning_to_dict(cfg.tuning)
             continue
-        sec = dataclasses.asdict(getattr(cfg, name))
-        out[name] = {k: _plain(v) for k, v in sec.items() if v is not None}
+        sec = {k: _plain(v) for k, v in dataclasses.asdict(getattr(cfg, name)).items() if v is not None}
+        if sec or name != "safety":  # [safety] with every range derived from the stroke is left out
+            out[name] = sec
     return out
 
 

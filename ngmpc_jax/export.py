@@ -1,9 +1,10 @@
 """Export fixed gains: the gain document, its test vectors, and the files of ``ngmpc export``.
 
 :func:`gain_document` designs the controller of a config (float64), certifies it
-(:mod:`ngmpc_jax.certification`), records test vectors with the JAX rollout and
-returns the document of :mod:`ngmpc_jax.gainfile` (without its checksum, which
-:func:`ngmpc_jax.gainfile.dumps` adds). Keys are documented in ``docs/gain-file.md``.
+(:mod:`ngmpc_jax.certification`), records test vectors with the JAX loop
+(:func:`record_test_vectors`) and returns the document of :mod:`ngmpc_jax.gainfile`
+(without its checksum, which :func:`ngmpc_jax.gainfile.dumps` adds). Keys are documented
+in ``docs/gain-file.md``.
 """
 
 from __future__ import annotations
@@ -14,24 +15,77 @@ import hashlib
 import json
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from . import dual_qp
 from .certification import certify
-from .closed_loop import rollout
 from .config import Config, ConfigError, config_to_dict
+from .controller import controller_init, controller_step
 from .design import Params, make_design, static_from_config
-from .gainfile import SCHEMA
+from .gainfile import SCHEMA, counts_of
 from .model import plant_from_config
 from .qp import default_iterations
 
-__all__ = ["gain_document", "TEST_VECTOR_SAMPLES", "QP_TOLERANCE"]
+__all__ = ["gain_document", "test_vector_schedule", "record_test_vectors", "TEST_VECTOR_SAMPLES"]
 
-TEST_VECTOR_SAMPLES = 1200
-QP_TOLERANCE = 1e-9  # relative tolerance of the multiplier signs (ngmpc_jax/qp.py)
+TEST_VECTOR_SAMPLES = 1600
 
 
 def _l(x):
     return np.asarray(x, np.float64).tolist()
+
+
+def test_vector_schedule(cfg: Config, T: int = TEST_VECTOR_SAMPLES):
+    """``(r_mm, y_fault, fault)`` of the recording, each ``(T,)``: where ``fault`` is True the
+    (invalid) value ``y_fault`` is fed instead of the plant's own measurement.
+
+    Three moves of ``T/3`` samples from rest: to the largest configured distance (extending,
+    saturated), back to 10 % of the reference range (retracting, saturated) with four sensor
+    faults (measurements beyond the valid range), and to a reference a quarter-range beyond
+    ``r_max`` (clamped to it). Together they exercise both limits, the QP (for
+    ``n_constrained > 1``), the fault path and the reference clamp.
+    """
+    y_lo, y_hi, r_lo, r_hi = cfg.safety_ranges()
+    span = r_hi - r_lo
+    third = T // 3
+    r = np.empty(T)
+    r[:third] = max(cfg.experiment.distances_mm)
+    r[third:2 * third] = r_lo + 0.1 * span
+    r[2 * third:] = r_hi + 0.25 * span
+    y_fault = np.zeros(T)
+    fault = np.zeros(T, bool)
+    k = third + third // 6
+    y_fault[k:k + 3] = y_hi + 0.5 * (y_hi - y_lo)
+    y_fault[k + third // 3] = y_lo - 0.5 * (y_hi - y_lo)
+    fault[k:k + 3] = fault[k + third // 3] = True
+    return r, y_fault, fault
+
+
+def record_test_vectors(cfg: Config, params: Params, r_mm, y_fault, fault):
+    """The JAX loop (float64) on the nominal linear plant, driven by ``r_mm``; where ``fault`` is
+    True the measurement fed is ``y_fault`` (any number, NaN and infinities included) instead of
+    the plant's. Returns ``(y_fed, u, status)`` arrays."""
+    plant = plant_from_config(cfg.plant)
+    static = static_from_config(cfg)
+    d = make_design(plant, params, static)
+    Ap, Bp, Cp = plant
+    n_aug = Ap.shape[0] + 1
+
+    def body(carry, inp):
+        xp, cs = carry
+        r, yf, f = inp
+        y = (Cp @ xp)[0]
+        y_fed = jnp.where(f, yf, y)
+        cs, out = controller_step(d, params, static, cs, y_fed, r)
+        xp = Ap @ xp + Bp[:, 0] * out.u
+        return (xp, cs), (y_fed, out.u, out.status)
+
+    init = (jnp.zeros((Ap.shape[0],), jnp.float64), controller_init(n_aug, jnp.float64))
+    _, (ys, us, st) = jax.jit(lambda a, b, c: jax.lax.scan(body, init, (a, b, c)))(
+        jnp.asarray(r_mm, jnp.float64), jnp.asarray(y_fault, jnp.float64), jnp.asarray(fault, bool))
+    return np.asarray(ys, np.float64), np.asarray(us, np.float64), np.asarray(st, np.int64)
 
 
 def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarlo: dict | None = None,
@@ -49,20 +103,16 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
     plant = plant_from_config(cfg.plant)
     static = static_from_config(cfg)
     d = make_design(plant, params, static)
-    r = float(max(cfg.experiment.distances_mm))
-    T = TEST_VECTOR_SAMPLES
-    res = rollout(params, np.asarray([r]), plant, static=static, steps=T, Ts=cfg.plant.Ts,
-                  band=cfg.experiment.settling_band, dtype="float64", trajectories=True)
-    ys, us = np.asarray(res.ys[0], np.float64), np.asarray(res.us[0], np.float64)
-    u_prev = np.concatenate([[0.0], us[:-1]])
-    at_limit = (np.abs(us - cfg.mpc.u_max) < 1e-9) | (np.abs(us - cfg.mpc.u_min) < 1e-9)
-    if static.du_max is not None:
-        at_limit |= np.abs(us - u_prev - static.du_max) < 1e-9
-    if static.du_min is not None:
-        at_limit |= np.abs(us - u_prev - static.du_min) < 1e-9
-    cfg_hash = hashlib.sha256(json.dumps(config_to_dict(cfg), sort_keys=True).encode()).hexdigest()
+    r_mm, y_fault, fault = test_vector_schedule(cfg)
+    ys, us, status = record_test_vectors(cfg, params, r_mm, y_fault, fault)
+    config = config_to_dict(cfg)   # with the exported parameters (which may differ from the config's own)
+    config["mpc"].update(alpha=float(params.alpha), R=float(params.R))
+    config["observer"]["poles"] = _l(params.poles)
+    config["nonlinear_gain"].update(k=float(params.k), e_max=float(params.e_max))
+    cfg_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     q = d.qp
-    return {
+    y_lo, y_hi, r_lo, r_hi = cfg.safety_ranges()
+    doc = {
         "schema": SCHEMA,
         "sample_time_s": float(cfg.plant.Ts),
         "units": {"y": "mm", "r": "mm", "u": "PWM counts (+ extends through valve 1, - retracts through valve 2)",
@@ -75,14 +125,19 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
                 "u_min": float(static.u_min), "u_max": float(static.u_max),
                 "du_min": None if static.du_min is None else float(static.du_min),
                 "du_max": None if static.du_max is None else float(static.du_max),
-                "qp": {"method": "primal-active-set", "max_iterations": default_iterations(static),
-                       "tolerance": QP_TOLERANCE, "G": _l(q.G), "W": _l(q.W), "H": _l(q.H)}},
+                "qp": {"method": dual_qp.METHOD, "max_iterations": default_iterations(static),
+                       "tol_factor": dual_qp.TOL_FACTOR, "dep_factor": dual_qp.DEP_FACTOR, "G": _l(q.G),
+                       "T": _l(q.T), "Kz": _l(q.Kz), "Ghat": _l(q.Ghat), "nu": _l(q.nu), "c": _l(q.c)}},
         "observer": {"poles": _l(params.poles), "K_obs": _l(d.K_obs),
                      "form": "predictor: xhat(k+1) = A xhat(k) + B du(k) + K_obs (y(k) - C xhat(k))"},
         "nonlinear_gain": {"k": float(params.k), "e_max": float(params.e_max),
                            "form": "k_nl(e) = cosh(k * min(max(e, -e_max), e_max)), e = C xhat(k) - r"},
+        "safety": {"y_min_mm": float(y_lo), "y_max_mm": float(y_hi), "r_min_mm": float(r_lo), "r_max_mm": float(r_hi),
+                   "on_invalid_y": "valves shut (u -> 0 within the rate limits); observer without innovation",
+                   "on_invalid_r": "non-finite: the last valid reference; outside [r_min_mm, r_max_mm]: clamped"},
         "certification": {"spectral_radius": cert["spectral_radius"],
                           "spectral_radius_limit": cert["spectral_radius_limit"],
+                          "spectral_radius_margin": cert["spectral_radius_margin"],
                           "k_nl_at_e_max": cert["k_nl_at_e_max"], "knl_stability_bound": cert["knl_stability_bound"],
                           "knl_margin": cert["knl_margin"],
                           "montecarlo_failure_rate": None if montecarlo is None else montecarlo["failure_rate"],
@@ -90,5 +145,8 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
                           "certified": bool(cert["certified"])},
         "provenance": {"package_version": version, "config_source": str(cfg.source), "config_sha256": cfg_hash,
                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-        "test_vectors": {"r_mm": [r] * T, "y_mm": _l(ys), "u_pwm": _l(us), "constrained_samples": int(at_limit.sum())},
+        "config": config,
+        "test_vectors": {"r_mm": _l(r_mm), "y_mm": _l(ys), "u_pwm": _l(us), "status": [int(s) for s in status]},
     }
+    doc["test_vectors"].update(counts_of(doc))
+    return doc

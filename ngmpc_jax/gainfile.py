@@ -1,54 +1,96 @@
-"""The gain file ``gains.json`` (schema ``ngmpc-gains/1``): canonical form, checksum, checks.
+"""The gain file ``gains.json`` (schema ``ngmpc-gains/2``, and ``/1`` read): canonical form,
+checksum, signature, and the checks of ``ngmpc verify``.
 
 NumPy only (no JAX): the process on the rig that loads a gain file needs neither JAX
-nor this project's design code. ``docs/gain-file.md`` documents every key.
+nor this project's traced design code. ``docs/gain-file.md`` documents every key.
 
 Canonical form and checksum
     ``sha256`` is the SHA-256 (lowercase hex) of the UTF-8 bytes of
     ``json.dumps(doc_without_sha256, sort_keys=True, separators=(",", ":"),
-    ensure_ascii=True, allow_nan=False)``: keys sorted, no whitespace, numbers as
-    Python writes them (the shortest decimal that reads back to the same double).
-    The file itself is the same document, with ``sha256``, written as
-    ``json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=True, allow_nan=False)``
-    plus a newline. :func:`check_document` requires both: the checksum (any change of
-    a value) and the layout (any change of the text, even one that parses to the same
-    double, such as a 17th significant digit).
+    ensure_ascii=True, allow_nan=False)``: it covers the values, not their spelling. The file
+    is the same document, with ``sha256``, written as ``json.dumps(doc, sort_keys=True,
+    indent=1, ensure_ascii=True, allow_nan=False)`` plus a newline; re-indenting it, or
+    writing a number with other digits that read back to the same double, changes nothing
+    that runs and is accepted.
+
+What the checksum cannot do, the checks do
+    Anyone can recompute a checksum, so ``verify`` trusts nothing derived: it recomputes
+    every derived number (design, QP data, observer gain, certification) from the primary
+    ones (plant, ``Ts``, ``alpha``, ``N``, ``Np``, ``R``, ``n_constrained``, limits, poles,
+    ``k``, ``e_max``, safety ranges) with :mod:`ngmpc_jax.design_np`, checks the primary
+    ones against the embedded config, certifies with the project's own margin floors, and
+    replays the test vectors with the generated C's code path and numbers *and* with the
+    independent piqp controller; the test vectors must exercise both limits, the
+    constraints, a sensor fault and a clamped reference. An edit that passes changes no
+    behaviour, or rewrites the file consistently from end to end, which only a signature
+    can tell apart: ``ngmpc export --sign KEY`` adds an HMAC-SHA256 over the document,
+    ``ngmpc verify --key KEY`` requires it.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from . import design_np, dual_qp
+from .limits import MIN_KNL_MARGIN, MIN_SPECTRAL_RADIUS_MARGIN, PWM_LIMIT
 from .config import ConfigError
 
-__all__ = ["SCHEMA", "GainFileError", "canonical_bytes", "checksum", "dumps", "load", "check_document",
-           "KEYS", "controller_from_document", "replay"]
+__all__ = ["SCHEMA", "SCHEMA_V1", "GainFileError", "canonical_bytes", "checksum", "dumps", "load", "check_document",
+           "KEYS", "controller_from_document", "replay", "counts_of", "sign", "read_key", "MAX_FILE_BYTES"]
 
-SCHEMA = "ngmpc-gains/1"
+SCHEMA = "ngmpc-gains/2"
+SCHEMA_V1 = "ngmpc-gains/1"
+MAX_FILE_BYTES = 64 * 2**20   # a gain file is about 1 MB; anything far larger is not one
+REPLAY_TOL = 1e-9             # PWM counts
+# What the test vectors must exercise (counted by the replay, not read from the file).
+MIN_SATURATED = 10            # samples at u_max, and again at u_min
+MIN_CONSTRAINED = 10          # samples where the constraints change the optimum
+MIN_FAULTS = 1                # samples with an invalid measurement
+MIN_SAMPLES = 1000
 
 
 class GainFileError(ConfigError):
     """A gain file that must not be used; the message is one line naming the key."""
 
 
-# Required keys of every section (exactly these; nothing else).
+# Required keys of every section (exactly these; nothing else), schema /2.
 KEYS = {
     "": {"schema", "sample_time_s", "units", "plant", "augmented", "laguerre", "mpc", "observer",
-         "nonlinear_gain", "certification", "provenance", "test_vectors", "sha256"},
+         "nonlinear_gain", "safety", "certification", "provenance", "config", "test_vectors", "sha256"},
     "units": {"y", "r", "u", "du", "time"},
     "plant": {"Ap", "Bp", "Cp"},
     "augmented": {"A", "B", "C"},
     "laguerre": {"alpha", "N", "Al", "L0"},
     "mpc": {"Np", "R", "Omega", "Psi", "K_mpc", "K_eta", "n_constrained", "M", "Mdu", "u_min", "u_max",
             "du_min", "du_max", "qp"},
-    "mpc.qp": {"method", "max_iterations", "tolerance", "G", "W", "H"},
+    "mpc.qp": {"method", "max_iterations", "tol_factor", "dep_factor", "G", "T", "Kz", "Ghat", "nu", "c"},
     "observer": {"poles", "K_obs", "form"},
     "nonlinear_gain": {"k", "e_max", "form"},
+    "safety": {"y_min_mm", "y_max_mm", "r_min_mm", "r_max_mm", "on_invalid_y", "on_invalid_r"},
+    "certification": {"spectral_radius", "spectral_radius_limit", "spectral_radius_margin", "k_nl_at_e_max",
+                      "knl_stability_bound", "knl_margin", "montecarlo_failure_rate", "montecarlo_scenarios",
+                      "certified"},
+    "provenance": {"package_version", "config_source", "config_sha256", "created"},
+    "test_vectors": {"r_mm", "y_mm", "u_pwm", "status", "saturated_samples", "constrained_samples", "fault_samples",
+                     "clamped_samples"},
+}
+OPTIONAL = {"": {"signature"}}
+SIGNATURE_KEYS = {"algorithm", "key_id", "value"}
+
+# Schema /1 (read only: written by ngmpc-jax before the exact QP and the input checks).
+KEYS_V1 = {
+    "": {"schema", "sample_time_s", "units", "plant", "augmented", "laguerre", "mpc", "observer",
+         "nonlinear_gain", "certification", "provenance", "test_vectors", "sha256"},
+    "units": KEYS["units"], "plant": KEYS["plant"], "augmented": KEYS["augmented"], "laguerre": KEYS["laguerre"],
+    "mpc": KEYS["mpc"],
+    "mpc.qp": {"method", "max_iterations", "tolerance", "G", "W", "H"},
+    "observer": KEYS["observer"], "nonlinear_gain": KEYS["nonlinear_gain"],
     "certification": {"spectral_radius", "spectral_radius_limit", "k_nl_at_e_max", "knl_stability_bound",
                       "knl_margin", "montecarlo_failure_rate", "montecarlo_scenarios", "certified"},
     "provenance": {"package_version", "config_source", "config_sha256", "created"},
@@ -56,8 +98,13 @@ KEYS = {
 }
 
 
-def canonical_bytes(doc: dict) -> bytes:
-    body = {k: v for k, v in doc.items() if k != "sha256"}
+# ---------------------------------------------------------------------------------------------
+# Canonical form, checksum, signature
+# ---------------------------------------------------------------------------------------------
+
+
+def canonical_bytes(doc: dict, *, exclude=("sha256",)) -> bytes:
+    body = {k: v for k, v in doc.items() if k not in exclude}
     return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode()
 
 
@@ -67,44 +114,111 @@ def checksum(doc: dict) -> str:
 
 def dumps(doc: dict) -> str:
     """The file's text: ``doc`` with its checksum, in the canonical layout."""
-    doc = {**doc, "sha256": checksum(doc)}
+    doc = {**{k: v for k, v in doc.items() if k != "sha256"}, "sha256": checksum(doc)}
     return json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=True, allow_nan=False) + "\n"
+
+
+def read_key(path) -> bytes:
+    """A signing key: the bytes of a file (at least 32; e.g. ``head -c 32 /dev/urandom > key``)."""
+    path = Path(path)
+    try:
+        key = path.read_bytes()
+    except FileNotFoundError:
+        raise GainFileError(f"{path}: no such key file") from None
+    except OSError as exc:
+        raise GainFileError(f"{path}: cannot read the key ({exc.strerror or exc})") from None
+    if len(key) < 32:
+        raise GainFileError(f"{path}: a key must have at least 32 bytes, got {len(key)} "
+                            "(make one with: head -c 32 /dev/urandom > KEY)")
+    return key
+
+
+def _mac(doc: dict, key: bytes) -> str:
+    return hmac.new(key, canonical_bytes(doc, exclude=("sha256", "signature")), hashlib.sha256).hexdigest()
+
+
+def sign(doc: dict, key: bytes) -> dict:
+    """``doc`` with ``signature``: HMAC-SHA256 of its canonical form (without sha256 and signature)."""
+    out = {k: v for k, v in doc.items() if k not in ("sha256", "signature")}
+    out["signature"] = {"algorithm": "hmac-sha256", "key_id": hashlib.sha256(key).hexdigest()[:16],
+                        "value": _mac(out, key)}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
 
 
 def _reject_constant(name):
     raise GainFileError(f"non-finite number {name} (NaN and infinities are not allowed)")
 
 
-def load(path) -> dict:
+def _parse_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise GainFileError(f"number {text[:40]} is out of the double range")
+    return x
+
+
+def _parse_int(text: str) -> int:
+    if len(text.lstrip("-")) > 30:
+        raise GainFileError(f"integer of {len(text)} digits is out of range")
+    return int(text)
+
+
+def load(path, key: bytes | None = None) -> dict:
     """Read and fully check a gain file (:func:`check_document`); returns the document."""
     path = Path(path)
     try:
+        if path.is_dir():
+            raise GainFileError(f"{path}: is a directory, expected a gain file")
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise GainFileError(f"{path}: {size} bytes is not a gain file (at most {MAX_FILE_BYTES})")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise GainFileError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise GainFileError(f"{path}: cannot read ({exc})") from None
+    except UnicodeDecodeError:
+        raise GainFileError(f"{path}: not UTF-8 text (not a gain file)") from None
+    except OSError as exc:
+        raise GainFileError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    doc = loads(text, str(path))
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except GainFileError as exc:
-        raise GainFileError(f"{path}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise GainFileError(f"{path}: not valid JSON (truncated?): {exc.msg} at line {exc.lineno}") from None
-    try:
-        check_document(doc, text)
+        check_document(doc, text, key=key)
     except GainFileError as exc:
         raise GainFileError(f"{path}: {exc}") from None
     return doc
 
 
-def _section(doc: dict, name: str) -> dict:
+def loads(text: str, name: str = "gain file") -> dict:
+    """Parse JSON text strictly: no NaN or infinities, no overflowing numbers, bounded nesting."""
+    try:
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_parse_float, parse_int=_parse_int)
+    except GainFileError as exc:
+        raise GainFileError(f"{name}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise GainFileError(f"{name}: not valid JSON (truncated?): {exc.msg} at line {exc.lineno}") from None
+    except RecursionError:
+        raise GainFileError(f"{name}: nested too deeply (not a gain file)") from None
+    except ValueError as exc:  # e.g. Python's limit on integer digits
+        raise GainFileError(f"{name}: not a valid number ({str(exc).splitlines()[0][:80]})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Field checks
+# ---------------------------------------------------------------------------------------------
+
+
+def _section(doc: dict, name: str, keys: dict) -> dict:
     sec = doc
     for part in name.split(".") if name else []:
         sec = sec[part]
     if not isinstance(sec, dict):
         raise GainFileError(f"{name} must be an object")
-    missing = sorted(KEYS[name] - set(sec))
-    unknown = sorted(set(sec) - KEYS[name])
+    optional = OPTIONAL.get(name, set()) if keys is KEYS else set()
+    missing = sorted(keys[name] - set(sec))
+    unknown = sorted(set(sec) - keys[name] - optional)
     where = f"{name}." if name else ""
     if missing:
         raise GainFileError(f"missing key {where}{missing[0]}")
@@ -114,17 +228,27 @@ def _section(doc: dict, name: str) -> dict:
 
 
 def _arr(field: str, v, shape) -> np.ndarray:
+    if isinstance(v, bool) or not isinstance(v, (list, int, float)):
+        raise GainFileError(f"{field} must be numbers, got {type(v).__name__}")
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):
-        raise GainFileError(f"{field} must be numbers, got {type(v).__name__}") from None
-    if isinstance(v, bool) or a.dtype == object:
-        raise GainFileError(f"{field} must be numbers")
+        raise GainFileError(f"{field} must be numbers of shape {tuple(shape)}") from None
     if a.shape != tuple(shape):
         raise GainFileError(f"{field} must have shape {tuple(shape)}, got {a.shape}")
+    if _has_bool(v):
+        raise GainFileError(f"{field} must be numbers, not true/false")
     if not np.all(np.isfinite(a)):
         raise GainFileError(f"{field} must be finite")
     return a
+
+
+def _has_bool(v) -> bool:
+    if isinstance(v, bool):
+        return True
+    if isinstance(v, list):
+        return any(_has_bool(x) for x in v)
+    return False
 
 
 def _num(field: str, v) -> float:
@@ -144,167 +268,344 @@ def _rule(ok: bool, field: str, rule: str, v) -> None:
         raise GainFileError(f"{field} must be {rule}, got {v!r}")
 
 
-def check_document(doc, text: str | None = None) -> None:
-    """Schema, keys, checksum, layout, shapes, ranges, consistency, certification, replay."""
+def _same(field: str, got, want, rtol: float = 1e-9) -> None:
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    scale = 1.0 + float(np.max(np.abs(want))) if want.size else 1.0
+    if got.shape != want.shape or not np.all(np.abs(got - want) <= rtol * scale):
+        raise GainFileError(f"{field} does not follow from the file's plant and parameters "
+                            "(recomputed by verify; the file was edited or is damaged)")
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole check
+# ---------------------------------------------------------------------------------------------
+
+
+def check_document(doc, text: str | None = None, *, key: bytes | None = None) -> None:
+    """Schema, keys, checksum, signature, numbers, recomputation, certification, replay.
+
+    ``text`` (the file as read) is accepted for compatibility; the layout is not checked.
+    """
     if not isinstance(doc, dict):
         raise GainFileError("the top level must be an object")
-    if doc.get("schema") != SCHEMA:
-        raise GainFileError(f"schema must be {SCHEMA!r}, got {doc.get('schema')!r}")
-    for name in KEYS:
-        _section(doc, name)
+    schema = doc.get("schema")
+    if schema not in (SCHEMA, SCHEMA_V1):
+        raise GainFileError(f"schema must be {SCHEMA!r} (or {SCHEMA_V1!r}), got {schema!r}")
+    keys = KEYS if schema == SCHEMA else KEYS_V1
+    for name in keys:
+        _section(doc, name, keys)
     if not isinstance(doc["sha256"], str) or doc["sha256"] != checksum(doc):
         raise GainFileError("sha256 does not match the contents (the file was changed after export)")
-    if text is not None and text != dumps({k: v for k, v in doc.items() if k != "sha256"}):
-        raise GainFileError("not in the canonical layout (the text was changed after export)")
-    _check_numbers(doc)
-    _check_consistency(doc)
-    c = doc["certification"]
-    if c["certified"] is not True:
+    _check_signature(doc, key)
+    p = _primaries(doc)
+    if schema == SCHEMA:
+        _check_config(doc, p)
+    _check_derived(doc, p)
+    _check_certification(doc, p)
+    if doc["certification"]["certified"] is not True:
         raise GainFileError("certification.certified is false (exported with --force): not for the rig")
-    err = replay(doc)
-    if not err <= 1e-9:
-        raise GainFileError(f"test_vectors: the real-time controller reproduces u_pwm only to {err:.3g} "
-                            "(must be 1e-9)")
+    _check_replay(doc, p)
 
 
-def _check_numbers(doc: dict) -> None:
+def _check_signature(doc: dict, key: bytes | None) -> None:
+    sig = doc.get("signature")
+    if sig is not None:
+        if not isinstance(sig, dict) or set(sig) != SIGNATURE_KEYS or not all(isinstance(sig[k], str) for k in sig):
+            raise GainFileError("signature must be {algorithm, key_id, value} (text)")
+        if sig["algorithm"] != "hmac-sha256":
+            raise GainFileError(f"signature.algorithm must be 'hmac-sha256', got {sig['algorithm']!r}")
+    if key is None:
+        return
+    if sig is None:
+        raise GainFileError("not signed, but --key was given: the file is not from a holder of that key")
+    if not hmac.compare_digest(sig["value"], _mac(doc, key)):
+        raise GainFileError(f"signature does not match this key (key_id {hashlib.sha256(key).hexdigest()[:16]}, "
+                            f"file signed with key_id {sig['key_id']})")
+
+
+def _primaries(doc: dict) -> dict:
+    """Shapes and ranges of the primary numbers; returns them as Python/NumPy values."""
     Ts = _num("sample_time_s", doc["sample_time_s"])
-    _rule(Ts > 0, "sample_time_s", "> 0", Ts)
-    n = len(doc["plant"]["Ap"]) if isinstance(doc["plant"]["Ap"], list) else 0
-    _rule(n >= 1, "plant.Ap", "a non-empty square matrix", doc["plant"]["Ap"])
-    na = n + 1
-    _arr("plant.Ap", doc["plant"]["Ap"], (n, n))
-    _arr("plant.Bp", doc["plant"]["Bp"], (n,))
-    _arr("plant.Cp", doc["plant"]["Cp"], (n,))
-    _arr("augmented.A", doc["augmented"]["A"], (na, na))
-    _arr("augmented.B", doc["augmented"]["B"], (na,))
-    _arr("augmented.C", doc["augmented"]["C"], (na,))
+    _rule(0 < Ts <= 10.0, "sample_time_s", "in (0, 10] s", Ts)
+    Ap_raw = doc["plant"]["Ap"]
+    n = len(Ap_raw) if isinstance(Ap_raw, list) else 0
+    _rule(1 <= n <= 20, "plant.Ap", "a square matrix of order 1 to 20", "?" if not n else f"{n} rows")
+    Ap = _arr("plant.Ap", Ap_raw, (n, n))
+    Bp = _arr("plant.Bp", doc["plant"]["Bp"], (n,))
+    Cp = _arr("plant.Cp", doc["plant"]["Cp"], (n,))
     lg, mp, ob, ng = doc["laguerre"], doc["mpc"], doc["observer"], doc["nonlinear_gain"]
     N = _int("laguerre.N", lg["N"])
-    _rule(N >= 1, "laguerre.N", ">= 1", N)
-    a = _num("laguerre.alpha", lg["alpha"])
-    _rule(0 <= a < 1, "laguerre.alpha", "in [0, 1)", a)
-    _arr("laguerre.Al", lg["Al"], (N, N))
-    _arr("laguerre.L0", lg["L0"], (N,))
+    _rule(1 <= N <= 20, "laguerre.N", "in [1, 20]", N)
+    alpha = _num("laguerre.alpha", lg["alpha"])
+    _rule(0 <= alpha < 1, "laguerre.alpha", "in [0, 1)", alpha)
     Np = _int("mpc.Np", mp["Np"])
-    _rule(Np >= N, "mpc.Np", f">= laguerre.N ({N})", Np)
+    _rule(N <= Np <= 1000, "mpc.Np", f"in [laguerre.N ({N}), 1000]", Np)
     R = _num("mpc.R", mp["R"])
     _rule(R > 0, "mpc.R", "> 0", R)
     m = _int("mpc.n_constrained", mp["n_constrained"])
-    _rule(1 <= m <= Np, "mpc.n_constrained", f"in [1, {Np}]", m)
-    Om = _arr("mpc.Omega", mp["Omega"], (N, N))
-    if not np.allclose(Om, Om.T, rtol=1e-12, atol=0) or np.min(np.linalg.eigvalsh(0.5 * (Om + Om.T))) <= 0:
-        raise GainFileError("mpc.Omega must be symmetric positive definite")
-    _arr("mpc.Psi", mp["Psi"], (N, na))
-    _arr("mpc.K_mpc", mp["K_mpc"], (na,))
-    _arr("mpc.K_eta", mp["K_eta"], (N, na))
-    _arr("mpc.M", mp["M"], (m, N))
-    _arr("mpc.Mdu", mp["Mdu"], (m, N))
+    _rule(1 <= m <= min(Np, 50), "mpc.n_constrained", f"in [1, {min(Np, 50)}]", m)
     u_min, u_max = _num("mpc.u_min", mp["u_min"]), _num("mpc.u_max", mp["u_max"])
-    _rule(u_min <= 0 <= u_max and u_min < u_max, "mpc.u_min", "<= 0 <= mpc.u_max and < mpc.u_max", u_min)
-    for key, sign in (("du_min", -1), ("du_max", 1)):
-        if mp[key] is not None:
-            v = _num(f"mpc.{key}", mp[key])
-            _rule(sign * v >= 0, f"mpc.{key}", ">= 0" if sign > 0 else "<= 0", v)
-    q = mp["qp"]
-    _rule(q["method"] == "primal-active-set", "mpc.qp.method", "'primal-active-set'", q["method"])
-    it = _int("mpc.qp.max_iterations", q["max_iterations"])
-    _rule(it >= 1, "mpc.qp.max_iterations", ">= 1", it)
-    tol = _num("mpc.qp.tolerance", q["tolerance"])
-    _rule(0 < tol < 1e-3, "mpc.qp.tolerance", "in (0, 1e-3)", tol)
-    P = m + (m - 1 if (mp["du_min"] is not None or mp["du_max"] is not None) else 0)
-    _arr("mpc.qp.G", q["G"], (P, N))
-    _arr("mpc.qp.W", q["W"], (N, P))
-    _arr("mpc.qp.H", q["H"], (P, P))
-    poles = _arr("observer.poles", ob["poles"], (na,))
+    _rule(-PWM_LIMIT <= u_min < 0 < u_max <= PWM_LIMIT, "mpc.u_min",
+          f"in [-{PWM_LIMIT:g}, 0) with mpc.u_max in (0, {PWM_LIMIT:g}] (the 8-bit PWM)", [u_min, u_max])
+    rate = {}
+    for k_, sign in (("du_min", -1), ("du_max", 1)):
+        if mp[k_] is None:
+            rate[k_] = None
+            continue
+        v = _num(f"mpc.{k_}", mp[k_])
+        _rule(sign * v >= 0 and abs(v) <= 2 * PWM_LIMIT, f"mpc.{k_}", ">= 0" if sign > 0 else "<= 0", v)
+        rate[k_] = v
+    poles = _arr("observer.poles", ob["poles"], (n + 1,))
     _rule(bool(np.all(np.abs(poles) < 1)), "observer.poles", "inside the unit disk", ob["poles"])
-    _arr("observer.K_obs", ob["K_obs"], (na,))
-    k, e_max = _num("nonlinear_gain.k", ng["k"]), _num("nonlinear_gain.e_max", ng["e_max"])
+    k = _num("nonlinear_gain.k", ng["k"])
+    e_max = _num("nonlinear_gain.e_max", ng["e_max"])
     _rule(k >= 0, "nonlinear_gain.k", ">= 0", k)
     _rule(e_max > 0, "nonlinear_gain.e_max", "> 0", e_max)
+    _rule(k * e_max <= 50, "nonlinear_gain.k", "<= 50 / e_max (cosh stays finite)", k)
+    p = {"Ts": Ts, "Ap": Ap, "Bp": Bp, "Cp": Cp, "N": N, "alpha": alpha, "Np": Np, "R": R, "m": m, "u_min": u_min,
+         "u_max": u_max, **rate, "poles": poles, "k": k, "e_max": e_max,
+         "has_rate": rate["du_min"] is not None or rate["du_max"] is not None}
+    if doc["schema"] == SCHEMA:
+        sf = doc["safety"]
+        vals = [_num(f"safety.{x}", sf[x]) for x in ("y_min_mm", "y_max_mm", "r_min_mm", "r_max_mm")]
+        _rule(vals[0] < vals[1], "safety.y_min_mm", "< safety.y_max_mm", vals[0])
+        _rule(vals[0] <= vals[2] < vals[3] <= vals[1], "safety.r_min_mm",
+              "< safety.r_max_mm, both inside [y_min_mm, y_max_mm]", vals[2:])
+        p["safety"] = vals
+        q = mp["qp"]
+        _rule(q["method"] == dual_qp.METHOD, "mpc.qp.method", repr(dual_qp.METHOD), q["method"])
+        _rule(_num("mpc.qp.tol_factor", q["tol_factor"]) == dual_qp.TOL_FACTOR, "mpc.qp.tol_factor",
+              f"{dual_qp.TOL_FACTOR!r} (the solver's constant)", q["tol_factor"])
+        _rule(_num("mpc.qp.dep_factor", q["dep_factor"]) == dual_qp.DEP_FACTOR, "mpc.qp.dep_factor",
+              f"{dual_qp.DEP_FACTOR!r} (the solver's constant)", q["dep_factor"])
+        it = _int("mpc.qp.max_iterations", q["max_iterations"])
+        _rule(1 <= it <= 1000, "mpc.qp.max_iterations", "in [1, 1000]", it)
+        p["max_iterations"] = it
+    else:
+        p["safety"] = [-math.inf, math.inf, -math.inf, math.inf]
+        if m != 1:
+            raise GainFileError(f"mpc.n_constrained is {m} in an {SCHEMA_V1} file, whose QP algorithm is not exact on "
+                                "near-degenerate problems: export it again with this version")
+    return p
+
+
+def _check_config(doc: dict, p: dict) -> None:
+    """Schema /2: the primary numbers are those of the embedded config it was exported from."""
+    cfg = doc["config"]
+    if not isinstance(cfg, dict):
+        raise GainFileError("config must be an object (the config the file was exported from)")
+    if doc["provenance"]["config_sha256"] != hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest():
+        raise GainFileError("provenance.config_sha256 does not match config")
+    try:
+        plant, mpc, obs, ng = cfg["plant"], cfg["mpc"], cfg["observer"], cfg["nonlinear_gain"]
+        pairs = [("sample_time_s", p["Ts"], plant["Ts"]), ("plant.Ap", p["Ap"], plant["Ap"]),
+                 ("plant.Bp", p["Bp"], plant["Bp"]), ("plant.Cp", p["Cp"], plant["Cp"]),
+                 ("laguerre.N", p["N"], mpc["N"]), ("laguerre.alpha", p["alpha"], mpc["alpha"]),
+                 ("mpc.Np", p["Np"], mpc["Np"]), ("mpc.R", p["R"], mpc["R"]),
+                 ("mpc.n_constrained", p["m"], mpc["n_constrained"]), ("mpc.u_min", p["u_min"], mpc["u_min"]),
+                 ("mpc.u_max", p["u_max"], mpc["u_max"]), ("observer.poles", p["poles"], obs["poles"]),
+                 ("nonlinear_gain.k", p["k"], ng["k"]), ("nonlinear_gain.e_max", p["e_max"], ng["e_max"])]
+        for k_ in ("du_min", "du_max"):
+            if (p[k_] is None) != (mpc.get(k_) is None) or (p[k_] is not None and p[k_] != mpc[k_]):
+                raise GainFileError(f"mpc.{k_} is not config.mpc.{k_}")
+        stroke = float(plant["stroke_mm"])
+        sf = cfg.get("safety", {})
+        want = [sf.get("y_min_mm", -stroke), sf.get("y_max_mm", 2 * stroke), sf.get("r_min_mm", 0.0),
+                sf.get("r_max_mm", stroke)]
+        pairs += [(f"safety.{x}", v, w) for x, v, w in zip(("y_min_mm", "y_max_mm", "r_min_mm", "r_max_mm"),
+                                                          p["safety"], want)]
+        tun = cfg.get("tuning", {})
+        c = doc["certification"]
+        pairs += [("certification.spectral_radius_margin", c["spectral_radius_margin"],
+                   tun.get("spectral_radius_margin", MIN_SPECTRAL_RADIUS_MARGIN)),
+                  ("certification.knl_margin", c["knl_margin"], tun.get("knl_margin", MIN_KNL_MARGIN))]
+        for field, got, want_ in pairs:
+            if not np.array_equal(np.asarray(got, np.float64), np.asarray(want_, np.float64)):
+                raise GainFileError(f"{field} is not the value of the embedded config it was exported from")
+    except (KeyError, TypeError, ValueError):
+        raise GainFileError("config lacks the plant, mpc, observer or nonlinear_gain values the file was made from") \
+            from None
+
+
+def _check_derived(doc: dict, p: dict) -> None:
+    """Every derived number, recomputed from the primary ones (NumPy float64) and compared."""
+    d = design_np.design(p["Ap"], p["Bp"], p["Cp"], alpha=p["alpha"], N=p["N"], Np=p["Np"], R=p["R"],
+                         n_constrained=p["m"], has_rate_limits=p["has_rate"], poles=p["poles"])
+    mp, q = doc["mpc"], doc["mpc"]["qp"]
+    n, N, m = len(p["Ap"]), p["N"], p["m"]
+    P = dual_qp.n_rows(m, p["has_rate"])
+    checks = [("augmented.A", doc["augmented"]["A"], d["A"]), ("augmented.B", doc["augmented"]["B"], d["B"]),
+              ("augmented.C", doc["augmented"]["C"], d["C"]), ("laguerre.Al", doc["laguerre"]["Al"], d["Al"]),
+              ("laguerre.L0", doc["laguerre"]["L0"], d["L0"]), ("mpc.Omega", mp["Omega"], d["Omega"]),
+              ("mpc.Psi", mp["Psi"], d["Psi"]), ("mpc.K_eta", mp["K_eta"], d["K_eta"]),
+              ("mpc.K_mpc", mp["K_mpc"], d["K_mpc"]), ("mpc.M", mp["M"], d["M"]), ("mpc.Mdu", mp["Mdu"], d["Mdu"]),
+              ("observer.K_obs", doc["observer"]["K_obs"], d["K_obs"]), ("mpc.qp.G", q["G"], d["G"])]
+    if doc["schema"] == SCHEMA:
+        checks += [("mpc.qp.T", q["T"], d["T"]), ("mpc.qp.Kz", q["Kz"], d["Kz"]), ("mpc.qp.Ghat", q["Ghat"], d["Ghat"]),
+                   ("mpc.qp.nu", q["nu"], d["nu"]), ("mpc.qp.c", q["c"], d["c"])]
+        it = dual_qp.default_iterations(m, N, p["has_rate"])
+        _rule(p["max_iterations"] >= it, "mpc.qp.max_iterations", f">= {it} (the solver's bound for this shape)",
+              p["max_iterations"])
+    else:
+        W = np.linalg.solve(d["Omega"], d["G"].T)
+        checks += [("mpc.qp.W", q["W"], W), ("mpc.qp.H", q["H"], d["G"] @ W)]
+    shapes = {"augmented.A": (n + 1, n + 1), "augmented.B": (n + 1,), "augmented.C": (n + 1,), "laguerre.Al": (N, N),
+              "laguerre.L0": (N,), "mpc.Omega": (N, N), "mpc.Psi": (N, n + 1), "mpc.K_eta": (N, n + 1),
+              "mpc.K_mpc": (n + 1,), "mpc.M": (m, N), "mpc.Mdu": (m, N), "observer.K_obs": (n + 1,),
+              "mpc.qp.G": (P, N), "mpc.qp.T": (N, N), "mpc.qp.Kz": (N, n + 1), "mpc.qp.Ghat": (P, N),
+              "mpc.qp.nu": (P,), "mpc.qp.c": (N,), "mpc.qp.W": (N, P), "mpc.qp.H": (P, P)}
+    for field, got, want in checks:
+        _same(field, _arr(field, got, shapes[field]), want)
+
+
+def _check_certification(doc: dict, p: dict) -> None:
+    """Certification from the recomputed design, with the file's margins (never below the floors)."""
     c = doc["certification"]
     for key in ("spectral_radius", "spectral_radius_limit", "k_nl_at_e_max", "knl_stability_bound", "knl_margin"):
         _num(f"certification.{key}", c[key])
+    if doc["schema"] == SCHEMA:
+        sr_margin = _num("certification.spectral_radius_margin", c["spectral_radius_margin"])
+    else:
+        sr_margin = 1.0 - _num("certification.spectral_radius_limit", c["spectral_radius_limit"])
+    _rule(MIN_SPECTRAL_RADIUS_MARGIN <= sr_margin < 1, "certification.spectral_radius_margin",
+          f"in [{MIN_SPECTRAL_RADIUS_MARGIN:g}, 1) (the project's floor)", sr_margin)
+    _rule(MIN_KNL_MARGIN <= c["knl_margin"] <= 10, "certification.knl_margin",
+          f"in [{MIN_KNL_MARGIN:g}, 10] (the project's floor)", c["knl_margin"])
+    if abs(c["spectral_radius_limit"] - (1.0 - sr_margin)) > 1e-12:
+        raise GainFileError("certification.spectral_radius_limit is not 1 - spectral_radius_margin")
     if c["montecarlo_failure_rate"] is not None:
         fr = _num("certification.montecarlo_failure_rate", c["montecarlo_failure_rate"])
         _rule(0 <= fr <= 1, "certification.montecarlo_failure_rate", "in [0, 1]", fr)
+        _rule(isinstance(c["montecarlo_scenarios"], int) and not isinstance(c["montecarlo_scenarios"], bool)
+              and c["montecarlo_scenarios"] >= 1, "certification.montecarlo_scenarios", "an integer >= 1",
+              c["montecarlo_scenarios"])
+    elif c["montecarlo_scenarios"] is not None:
+        raise GainFileError("certification.montecarlo_scenarios must be null without a failure rate")
     if not isinstance(c["certified"], bool):
         raise GainFileError("certification.certified must be true or false")
-    tv = doc["test_vectors"]
-    T = len(tv["u_pwm"]) if isinstance(tv["u_pwm"], list) else -1
-    _rule(T >= 1000, "test_vectors.u_pwm", "a list of at least 1000 samples", T)
-    for key in ("r_mm", "y_mm", "u_pwm"):
-        _arr(f"test_vectors.{key}", tv[key], (T,))
-    _int("test_vectors.constrained_samples", tv["constrained_samples"])
-
-
-def _check_consistency(doc: dict) -> None:
-    """The stored design agrees with itself: recomputed in NumPy from the file's own numbers."""
-    A, B, C = (np.asarray(doc["augmented"][k], np.float64) for k in ("A", "B", "C"))
-    mp, ob = doc["mpc"], doc["observer"]
-    Om, Psi, L0 = (np.asarray(x, np.float64) for x in (mp["Omega"], mp["Psi"], doc["laguerre"]["L0"]))
-    K_eta = np.linalg.solve(Om, Psi)
-    if not np.allclose(np.asarray(mp["K_eta"]), K_eta, rtol=1e-9, atol=1e-12):
-        raise GainFileError("mpc.K_eta does not equal Omega^-1 Psi")
-    if not np.allclose(np.asarray(mp["K_mpc"]), L0 @ K_eta, rtol=1e-9, atol=1e-12):
-        raise GainFileError("mpc.K_mpc does not equal L0^T Omega^-1 Psi")
-    # Characteristic polynomials, not eigenvalues: clustered poles (0.01, 0.0105, ...) make
-    # eigenvalues ill-conditioned, their polynomial's coefficients are not.
-    got = np.poly(A - np.outer(np.asarray(ob["K_obs"]), C))
-    want = np.poly(np.asarray(ob["poles"], np.float64))
-    if not np.allclose(got, want, rtol=0, atol=1e-9):
-        raise GainFileError("observer.K_obs does not place observer.poles")
-    c = doc["certification"]
-    rho = spectral_radius(doc)
+    A, B, C = design_np.augment(p["Ap"], p["Bp"], p["Cp"])
+    K_mpc = np.asarray(doc["mpc"]["K_mpc"], np.float64)
+    K_obs = np.asarray(doc["observer"]["K_obs"], np.float64)
+    rho = design_np.spectral_radius(design_np.closed_loop_matrix(p["Ap"], p["Bp"], p["Cp"], A, B, C, K_mpc, K_obs))
     if abs(rho - c["spectral_radius"]) > 1e-9:
-        raise GainFileError(f"certification.spectral_radius {c['spectral_radius']} does not match the loop ({rho})")
-    if c["certified"] and not (rho <= c["spectral_radius_limit"]
-                               and (1 + c["knl_margin"]) * c["k_nl_at_e_max"] < c["knl_stability_bound"]):
-        raise GainFileError("certification.certified is true but the margins are not met")
-    knl = math.cosh(doc["nonlinear_gain"]["k"] * doc["nonlinear_gain"]["e_max"])
+        raise GainFileError(f"certification.spectral_radius {c['spectral_radius']} is not the loop's ({rho})")
+    knl = math.cosh(p["k"] * p["e_max"])
     if abs(knl - c["k_nl_at_e_max"]) > 1e-9 * knl:
-        raise GainFileError("certification.k_nl_at_e_max does not equal cosh(k e_max)")
+        raise GainFileError("certification.k_nl_at_e_max is not cosh(k e_max)")
+    bound = design_np.knl_stability_bound(p["Ap"], p["Bp"], p["Cp"], A, B, C, K_mpc, K_obs, tol=1e-4)
+    if not (abs(bound - c["knl_stability_bound"]) <= 2e-4 or (math.isinf(bound) and c["knl_stability_bound"] > 1e3)):
+        raise GainFileError(f"certification.knl_stability_bound {c['knl_stability_bound']} is not the loop's ({bound:.6g})")
+    ok = rho <= 1.0 - sr_margin and (1 + c["knl_margin"]) * knl < bound
+    if c["certified"] and not ok:
+        raise GainFileError("certification.certified is true but the margins are not met")
+    if not c["certified"] and ok:
+        raise GainFileError("certification.certified is false but the margins are met (the file was edited)")
 
 
-def spectral_radius(doc: dict, g: float = 1.0) -> float:
-    """Spectral radius of the nominal loop (plant, observer, law with ``k_nl = g``), NumPy."""
-    Ap = np.asarray(doc["plant"]["Ap"], np.float64)
-    Bp = np.asarray(doc["plant"]["Bp"], np.float64)
-    Cp = np.asarray(doc["plant"]["Cp"], np.float64)
-    A, B, C = (np.asarray(doc["augmented"][k], np.float64) for k in ("A", "B", "C"))
-    K = np.asarray(doc["mpc"]["K_mpc"], np.float64).copy()
-    K[-1] *= g
-    Ko = np.asarray(doc["observer"]["K_obs"], np.float64)
-    n, na = Ap.shape[0], A.shape[0]
-    Z = np.zeros((n + na + 1, n + na + 1))
-    du_row = np.concatenate([np.zeros(n), -K, [0.0]])
-    u_row = du_row.copy()
-    u_row[-1] = 1.0
-    Z[:n, :n] = Ap
-    Z[:n] += np.outer(Bp, u_row)
-    Z[n:n + na, :n] = np.outer(Ko, Cp)
-    Z[n:n + na, n:n + na] = A - np.outer(Ko, C)
-    Z[n:n + na] += np.outer(B, du_row)
-    Z[-1] = u_row
-    return float(np.max(np.abs(np.linalg.eigvals(Z))))
+# ---------------------------------------------------------------------------------------------
+# Controllers of a document, and the replay
+# ---------------------------------------------------------------------------------------------
 
 
-def controller_from_document(doc: dict):
-    """The NumPy + piqp :class:`~ngmpc_jax.realtime.RealtimeController` of a gain file."""
+def controller_from_document(doc: dict, solver: str = "piqp"):
+    """The :class:`~ngmpc_jax.realtime.RealtimeController` of a gain file.
+
+    ``solver="piqp"``: the independent NumPy + piqp controller (its own QP data from the
+    file's Omega, Psi, M, Mdu). ``solver="dual"``: the generated C's path with the file's
+    own numbers (``K_mpc``; ``Kz``, ``Ghat``, ``nu``, ``c``, ``max_iterations``).
+    """
     from .realtime import RealtimeController
 
     mp = doc["mpc"]
     gains = {"A": doc["augmented"]["A"], "B": doc["augmented"]["B"], "L0": doc["laguerre"]["L0"],
              "Omega": mp["Omega"], "Psi": mp["Psi"], "K_obs": doc["observer"]["K_obs"], "M": mp["M"], "Mdu": mp["Mdu"]}
+    sf = doc.get("safety")
+    ranges = {} if sf is None else {"y_min": sf["y_min_mm"], "y_max": sf["y_max_mm"], "r_min": sf["r_min_mm"],
+                                    "r_max": sf["r_max_mm"]}
+    qp = None
+    if solver == "dual" and doc["schema"] == SCHEMA:
+        q = mp["qp"]
+        qp = {k: q[k] for k in ("T", "Kz", "Ghat", "nu", "c")}
+        qp["max_iterations"] = q["max_iterations"]
     return RealtimeController(gains, k=doc["nonlinear_gain"]["k"], e_max=doc["nonlinear_gain"]["e_max"],
-                              u_min=mp["u_min"], u_max=mp["u_max"], du_min=mp["du_min"], du_max=mp["du_max"])
+                              u_min=mp["u_min"], u_max=mp["u_max"], du_min=mp["du_min"], du_max=mp["du_max"],
+                              solver=solver, qp=qp, K_mpc=mp["K_mpc"], **ranges)
 
 
-def replay(doc: dict) -> float:
-    """Max ``|u - u_pwm|`` of the real-time controller driven by the test vectors' ``y`` and ``r``."""
-    ctl = controller_from_document(doc)
+def replay(doc: dict, solver: str = "dual"):
+    """Drive a controller of the document with the test vectors.
+
+    Returns ``(u, status, constrained)`` arrays: commands, status bits, and whether the
+    constraints changed the optimum at each sample.
+    """
+    ctl = controller_from_document(doc, solver)
     tv = doc["test_vectors"]
-    err = 0.0
-    for r, y, u in zip(tv["r_mm"], tv["y_mm"], tv["u_pwm"]):
-        err = max(err, abs(ctl.step(y, r) - u))
-    return err
+    us, st, con = [], [], []
+    for r, y in zip(tv["r_mm"], tv["y_mm"]):
+        before = ctl.qp_solves
+        us.append(ctl.step(y, r))
+        st.append(ctl.status)
+        con.append(ctl.qp_solves > before)
+    return np.asarray(us), np.asarray(st, np.int64), np.asarray(con)
+
+
+def counts_of(doc: dict) -> dict:
+    """What the test vectors exercise, counted by a replay of the C's path."""
+    return _counts(doc["mpc"], *replay(doc, "dual"))
+
+
+def _counts(mp: dict, u, status, constrained) -> dict:
+    return {"saturated_samples": int(np.sum(np.abs(u - mp["u_max"]) <= REPLAY_TOL)
+                                     + np.sum(np.abs(u - mp["u_min"]) <= REPLAY_TOL)),
+            "constrained_samples": int(np.sum(constrained)),
+            "fault_samples": int(np.sum((status & 1) != 0)),
+            "clamped_samples": int(np.sum((status & 4) != 0))}
+
+
+def _check_replay(doc: dict, p: dict) -> None:
+    tv = doc["test_vectors"]
+    T = len(tv["u_pwm"]) if isinstance(tv["u_pwm"], list) else -1
+    _rule(MIN_SAMPLES <= T <= 100_000, "test_vectors.u_pwm", f"a list of {MIN_SAMPLES} to 100000 samples", T)
+    r = _arr("test_vectors.r_mm", tv["r_mm"], (T,))
+    y = _arr("test_vectors.y_mm", tv["y_mm"], (T,))
+    u_file = _arr("test_vectors.u_pwm", tv["u_pwm"], (T,))
+    del r, y
+    if doc["schema"] == SCHEMA_V1:
+        u_rt, _, _ = replay(doc, "piqp")
+        err = float(np.max(np.abs(u_rt - u_file)))
+        if not err <= REPLAY_TOL:
+            raise GainFileError(f"test_vectors: the real-time controller reproduces u_pwm only to {err:.3g} "
+                                f"(must be {REPLAY_TOL:g})")
+        sat = (np.sum(np.abs(u_file - p["u_max"]) <= REPLAY_TOL), np.sum(np.abs(u_file - p["u_min"]) <= REPLAY_TOL))
+        _rule(max(sat) >= MIN_SATURATED, "test_vectors.u_pwm", f"a recording with >= {MIN_SATURATED} samples at a limit",
+              int(max(sat)))
+        return
+    st_file = tv["status"]
+    if not isinstance(st_file, list) or len(st_file) != T or not all(
+            isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 16 for s in st_file):
+        raise GainFileError(f"test_vectors.status must be {T} integers in [0, 15]")
+    u_c, st_c, con = replay(doc, "dual")
+    err = float(np.max(np.abs(u_c - u_file)))
+    if not err <= REPLAY_TOL:
+        raise GainFileError(f"test_vectors: the generated C's algorithm with the file's numbers reproduces u_pwm only to "
+                            f"{err:.3g} (must be {REPLAY_TOL:g})")
+    if not np.array_equal(st_c, np.asarray(st_file)):
+        i = int(np.argmax(st_c != np.asarray(st_file)))
+        raise GainFileError(f"test_vectors.status[{i}] is {st_file[i]}, the controller's is {int(st_c[i])}")
+    u_rt, st_rt, _ = replay(doc, "piqp")
+    err = float(np.max(np.abs(u_rt - u_file)))
+    if not err <= REPLAY_TOL:
+        raise GainFileError(f"test_vectors: the real-time controller (piqp) reproduces u_pwm only to {err:.3g} "
+                            f"(must be {REPLAY_TOL:g})")
+    counts = _counts(doc["mpc"], u_c, st_c, con)
+    for key, val in counts.items():
+        if tv[key] != val:
+            raise GainFileError(f"test_vectors.{key} is {tv[key]!r}, the replay counts {val}")
+    n_max = int(np.sum(np.abs(u_c - p["u_max"]) <= REPLAY_TOL))
+    n_min = int(np.sum(np.abs(u_c - p["u_min"]) <= REPLAY_TOL))
+    _rule(min(n_max, n_min) >= MIN_SATURATED, "test_vectors",
+          f"a recording with >= {MIN_SATURATED} samples at u_max and at u_min", [n_max, n_min])
+    _rule(counts["constrained_samples"] >= MIN_CONSTRAINED, "test_vectors.constrained_samples",
+          f">= {MIN_CONSTRAINED} (the recording must exercise the constraints)", counts["constrained_samples"])
+    _rule(counts["fault_samples"] >= MIN_FAULTS, "test_vectors.fault_samples",
+          f">= {MIN_FAULTS} (the recording must exercise an invalid measurement)", counts["fault_samples"])

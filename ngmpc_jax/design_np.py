@@ -1,0 +1,141 @@
+"""The controller's design from its primary numbers, in NumPy float64 (no JAX).
+
+``ngmpc verify`` recomputes every derived number of a gain file with this module and
+compares: a file whose matrices do not follow from its plant and parameters is refused.
+It is written from the paper's equations in their direct, non-recursive form, apart from
+the traced design of :mod:`ngmpc_jax.design` (Wang's recursion, ``lax.scan``):
+
+* augmented model, eq. (8); Laguerre network, eqs. (16)-(18);
+* ``Omega = G' G + R I`` and ``Psi = G' F`` with ``Y = F x + Phi dU``, ``dU = Lstack eta``,
+  ``G = Phi Lstack`` (eqs. 12-14, 19-22; ``Q = C' C``);
+* ``K_eta = Omega^-1 Psi``, ``K_mpc = L(0)' K_eta`` (eq. 24); rows ``M``, ``Mdu`` (eq. 26);
+* the observer gain by Ackermann's formula (eq. 15);
+* the QP's projection form (:func:`ngmpc_jax.dual_qp.prepare`);
+* the closed-loop matrix of the nominal loop and its ``k_nl`` stability bound
+  (:mod:`ngmpc_jax.stability` states the coordinates).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import dual_qp
+from .laguerre import lagd
+
+__all__ = ["augment", "laguerre_rows", "omega_psi", "observer_gain", "design", "closed_loop_matrix",
+           "spectral_radius", "knl_stability_bound"]
+
+
+def augment(Ap, Bp, Cp):
+    """``(A, B, C)`` of eq. (8) with ``B (na,)`` and ``C (na,)``."""
+    Ap = np.asarray(Ap, np.float64)
+    Bp, Cp = np.asarray(Bp, np.float64).reshape(-1), np.asarray(Cp, np.float64).reshape(-1)
+    n = Ap.shape[0]
+    A = np.eye(n + 1)
+    A[:n, :n] = Ap
+    A[n, :n] = Cp @ Ap
+    B = np.concatenate([Bp, [Cp @ Bp]])
+    C = np.zeros(n + 1)
+    C[n] = 1.0
+    return A, B, C
+
+
+def laguerre_rows(alpha: float, N: int, length: int):
+    """``(Al, L0, Ls)`` with ``Ls (length, N)``: row ``i`` is ``L(i)' = (Al^i L(0))'``."""
+    Al, L0 = lagd(float(alpha), int(N), xp=np)
+    Ls = np.zeros((length, N))
+    v = L0.copy()
+    for i in range(length):
+        Ls[i] = v
+        v = Al @ v
+    return Al, L0, Ls
+
+
+def omega_psi(A, B, C, Ls, R: float, Np: int):
+    """``Omega, Psi`` from the stacked prediction ``Y = F x + Phi dU`` (eqs. 12-14, 22)."""
+    na = A.shape[0]
+    N = Ls.shape[1]
+    F = np.zeros((Np, na))
+    markov = np.zeros(Np)   # C A^i B
+    Ai = np.eye(na)
+    for i in range(Np):
+        markov[i] = C @ Ai @ B
+        Ai = A @ Ai
+        F[i] = C @ Ai
+    Phi = np.zeros((Np, Np))
+    for i in range(Np):
+        Phi[i, :i + 1] = markov[i::-1]
+    Gm = Phi @ Ls[:Np]
+    return Gm.T @ Gm + float(R) * np.eye(N), Gm.T @ F
+
+
+def observer_gain(A, C, poles):
+    """Ackermann: ``K_obs = p(A) O^-1 e_n`` places ``eig(A - K_obs C)`` at ``poles``."""
+    na = A.shape[0]
+    pA = np.eye(na)
+    for p in np.asarray(poles, np.float64):
+        pA = pA @ (A - p * np.eye(na))
+    O = np.vstack([C @ np.linalg.matrix_power(A, i) for i in range(na)])
+    e = np.zeros(na)
+    e[-1] = 1.0
+    return pA @ np.linalg.solve(O, e)
+
+
+def design(Ap, Bp, Cp, *, alpha, N, Np, R, n_constrained, has_rate_limits, poles) -> dict:
+    """Every derived number of a gain file, keyed as in ``docs/gain-file.md``."""
+    A, B, C = augment(Ap, Bp, Cp)
+    m = int(n_constrained)
+    Al, L0, Ls = laguerre_rows(alpha, N, max(int(Np), m))
+    Omega, Psi = omega_psi(A, B, C, Ls, R, int(Np))
+    K_eta = np.linalg.solve(Omega, Psi)
+    M = np.cumsum(Ls[:m], axis=0)
+    Mdu = Ls[:m].copy()
+    G = dual_qp.stack_rows(M, Mdu, has_rate_limits)
+    return {"A": A, "B": B, "C": C, "Al": Al, "L0": L0, "Omega": Omega, "Psi": Psi, "K_eta": K_eta,
+            "K_mpc": L0 @ K_eta, "M": M, "Mdu": Mdu, "K_obs": observer_gain(A, C, poles), "G": G,
+            **dual_qp.prepare(Omega, Psi, G, L0)}
+
+
+def closed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, g: float = 1.0):
+    """``Acl(g)`` over ``z = [xp; xhat; u(k-1)]`` (:mod:`ngmpc_jax.stability`), ``(2n+2, 2n+2)``."""
+    Ap = np.asarray(Ap, np.float64)
+    Bp, Cp = np.asarray(Bp, np.float64).reshape(-1), np.asarray(Cp, np.float64).reshape(-1)
+    K = np.asarray(K_mpc, np.float64).copy()
+    K[-1] *= g
+    n, na = Ap.shape[0], A.shape[0]
+    Z = np.zeros((n + na + 1, n + na + 1))
+    du_row = np.concatenate([np.zeros(n), -K, [0.0]])
+    u_row = du_row.copy()
+    u_row[-1] = 1.0
+    Z[:n, :n] = Ap
+    Z[:n] += np.outer(Bp, u_row)
+    Z[n:n + na, :n] = np.outer(K_obs, Cp)
+    Z[n:n + na, n:n + na] = A - np.outer(K_obs, C)
+    Z[n:n + na] += np.outer(B, du_row)
+    Z[-1] = u_row
+    return Z
+
+
+def spectral_radius(M) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def knl_stability_bound(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, *, tol: float = 1e-4, g_max: float = 1e4) -> float:
+    """Smallest constant ``g >= 1`` with spectral radius >= 1 (doubling, then bisection to ``tol``)."""
+    def rho(g):
+        return spectral_radius(closed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, g))
+
+    if rho(1.0) >= 1.0:
+        return 1.0
+    lo, hi = 1.0, 2.0
+    while rho(hi) < 1.0:
+        lo, hi = hi, 2.0 * hi
+        if hi > g_max:
+            return float("inf")
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if rho(mid) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return hi
