@@ -63,7 +63,21 @@ __all__ = [
     "parse_config",
     "apply_overrides",
     "config_to_dict",
+    "plant_warnings",
 ]
+
+# Upper bounds, each with its reason (a config past them would run out of memory or for hours).
+PLANT_MAX_ORDER = 20         # ARX models of this rig are order 3; the rank tests raise A to the power n + 1
+PLANT_MAX_ABS = 1e6          # |entries| of Ap, Bp, Cp: the observability matrix holds C A^(n+1), which must
+#                              stay finite (1e6-scale entries of a 20-state model stay below 1e150)
+MPC_MAX_NP = 1000            # the design scans Np prediction steps and the plant's powers A^Np must stay finite
+MPC_MAX_N = 20               # Laguerre terms: eta has N entries; the QP's vertex has N active rows (the paper: 3)
+MPC_MAX_CONSTRAINED = 50     # QP rows (2 m - 1 with rate limits); the in-loop QP runs 3 (rows + N) iterations
+PWM_MAX = 255.0              # the valves are driven by an 8-bit PWM: |u| <= 255 counts
+DELAY_MAX = 100              # perturbations.delay, samples: the delay line is unrolled in the rollout (compile
+#                              time grows ~0.2 s per sample); 100 samples is 1 s at Ts = 10 ms, 50x the paper's 2
+DISTANCES_MAX = 1000         # experiment.distances_mm: every distance multiplies every batch
+CONFIG_MAX_BYTES = 16 * 2**20  # a config is a few kB; refuse to read /dev/zero or a stray archive
 
 
 class ConfigError(ValueError):
@@ -478,12 +492,19 @@ def _parse_plant(raw: dict) -> PlantConfig:
     s = _section(raw, "plant")
     Ap = _matrix("plant.Ap", _require(s, "plant", "Ap"))
     n = len(Ap)
+    if n > PLANT_MAX_ORDER:
+        raise ConfigError(f"plant.Ap must be at most {PLANT_MAX_ORDER} x {PLANT_MAX_ORDER} (the model's order), "
+                          f"got {n} x {n}")
     Bp = _vector("plant.Bp", _require(s, "plant", "Bp"))
     if len(Bp) != n:
         raise ConfigError(f"plant.Bp must have {n} entries to match plant.Ap ({n} x {n}), got {len(Bp)}")
     Cp = _vector("plant.Cp", _require(s, "plant", "Cp"))
     if len(Cp) != n:
         raise ConfigError(f"plant.Cp must have {n} entries to match plant.Ap ({n} x {n}), got {len(Cp)}")
+    for name, v in (("Ap", [x for row in Ap for x in row]), ("Bp", Bp), ("Cp", Cp)):
+        for i, x in enumerate(v):
+            where = f"plant.{name}[{i // n}][{i % n}]" if name == "Ap" else f"plant.{name}[{i}]"
+            _check(abs(x) <= PLANT_MAX_ABS, where, "in [-1e6, 1e6] (larger entries overflow the model's rank tests)", x)
     Ts = _number("plant.Ts", s.get("Ts", 0.01))
     _check(Ts > 0, "plant.Ts", "> 0 s", Ts)
     p = _number("plant.supply_pressure_MPa", s.get("supply_pressure_MPa", 0.6))
@@ -502,13 +523,19 @@ def _check_model(plant: PlantConfig) -> None:
     from . import model
 
     Ap, Bp, Cp = (np.asarray(x, dtype=float) for x in (plant.Ap, plant.Bp, plant.Cp))
-    A, B, C = model.augment_np(Ap, Bp.reshape(-1, 1), Cp.reshape(1, -1))
-    if not model.is_observable_np(A, C):
+    try:
+        with np.errstate(over="raise", invalid="raise"):
+            A, B, C = model.augment_np(Ap, Bp.reshape(-1, 1), Cp.reshape(1, -1))
+            observable, controllable = model.is_observable_np(A, C), model.is_controllable_np(A, B)
+    except (FloatingPointError, np.linalg.LinAlgError):
+        raise ConfigError("plant: the augmented model's rank tests overflow; scale plant.Ap, plant.Bp and "
+                          "plant.Cp") from None
+    if not observable:
         raise ConfigError(
             "plant: the augmented model (eq. 9) is not observable from y, "
             "so no observer can be placed; check plant.Ap and plant.Cp"
         )
-    if not model.is_controllable_np(A, B):
+    if not controllable:
         raise ConfigError(
             "plant: the augmented model (eq. 9) is not controllable from du; "
             "check plant.Ap and plant.Bp (a zero at z = 1 cancels the integrator)"
@@ -519,9 +546,9 @@ def _parse_mpc(raw: dict) -> MPCConfig:
     s = _section(raw, "mpc")
     d = MPCConfig()
     Np = _integer("mpc.Np", s.get("Np", d.Np))
-    _check(Np >= 1, "mpc.Np", ">= 1", Np)
+    _check(1 <= Np <= MPC_MAX_NP, "mpc.Np", f"in [1, {MPC_MAX_NP}] (the design scans the horizon)", Np)
     N = _integer("mpc.N", s.get("N", d.N))
-    _check(N >= 1, "mpc.N", ">= 1", N)
+    _check(1 <= N <= MPC_MAX_N, "mpc.N", f"in [1, {MPC_MAX_N}] (Laguerre terms)", N)
     _check(Np >= N, "mpc.Np", f">= mpc.N ({N})", Np)
     alpha = _number("mpc.alpha", s.get("alpha", d.alpha))
     _check(0.0 <= alpha < 1.0, "mpc.alpha", "in [0, 1)", alpha)
@@ -529,15 +556,22 @@ def _parse_mpc(raw: dict) -> MPCConfig:
     _check(R > 0, "mpc.R", "> 0", R)
     u_min = _number("mpc.u_min", s.get("u_min", d.u_min))
     u_max = _number("mpc.u_max", s.get("u_max", d.u_max))
+    for key, u in (("u_min", u_min), ("u_max", u_max)):
+        _check(abs(u) <= PWM_MAX, f"mpc.{key}", "in [-255, 255] (the valves' PWM is 8-bit: |u| <= 255 counts)", u)
     _check(u_min < u_max, "mpc.u_min", f"< mpc.u_max ({_fmt(u_max)})", u_min)
     _check(u_min <= 0.0 <= u_max, "mpc.u_min", "<= 0 <= mpc.u_max (u = 0 holds the rod)", u_min)
     m = _integer("mpc.n_constrained", s.get("n_constrained", d.n_constrained))
-    _check(m >= 1, "mpc.n_constrained", ">= 1", m)
+    _check(1 <= m <= MPC_MAX_CONSTRAINED, "mpc.n_constrained",
+           f"in [1, {MPC_MAX_CONSTRAINED}] (QP rows; the in-loop QP's cost grows with them)", m)
     _check(m <= Np, "mpc.n_constrained", f"<= mpc.Np ({Np}), the prediction horizon", m)
     du_min = s.get("du_min")
     du_max = s.get("du_max")
     du_min = None if du_min is None else _number("mpc.du_min", du_min)
     du_max = None if du_max is None else _number("mpc.du_max", du_max)
+    for key, du in (("du_min", du_min), ("du_max", du_max)):
+        if du is not None:
+            _check(abs(du) <= 2 * PWM_MAX, f"mpc.{key}",
+                   "in [-510, 510] PWM counts per sample (the widest move inside [-255, 255])", du)
     if du_min is not None and du_max is not None:
         _check(du_min < du_max, "mpc.du_min", f"< mpc.du_max ({_fmt(du_max)})", du_min)
     it = _integer("mpc.qp_iterations", s.get("qp_iterations", d.qp_iterations))
@@ -577,6 +611,8 @@ def _parse_experiment(raw: dict, stroke_mm: float, Ts: float) -> ExperimentConfi
     dist = _vector("experiment.distances_mm", s.get("distances_mm", list(d.distances_mm)))
     if not dist:
         raise ConfigError("experiment.distances_mm must not be empty")
+    if len(dist) > DISTANCES_MAX:
+        raise ConfigError(f"experiment.distances_mm must hold at most {DISTANCES_MAX} distances, got {len(dist)}")
     for i, x in enumerate(dist):
         _check(0.0 < x <= stroke_mm, f"experiment.distances_mm[{i}]", f"in (0, {_fmt(stroke_mm)}] mm (the stroke)", x)
     dur = _number("experiment.duration_s", s.get("duration_s", d.duration_s))
@@ -927,12 +963,40 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
                  montecarlo=_parse_montecarlo(raw), tuning=_parse_tuning(raw), pi=_parse_pi(raw),
                  pfc_o=_parse_pfc_o(raw, plant), physics_plant=_parse_physics_plant(raw, plant), source=source)
     _check_families(plant, cfg.perturbations)
+    _check_horizons(cfg)
     if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > cfg.experiment.duration_s:
         raise ConfigError(f"tuning.duration_s must be <= experiment.duration_s ({_fmt(cfg.experiment.duration_s)} s), "
                           f"got {_fmt(cfg.tuning.duration_s)}")
     if cfg.mpc.du_min is not None or cfg.mpc.du_max is not None:
         _check_rate_feasible(cfg)
     return cfg
+
+
+def _check_horizons(cfg: Config) -> None:
+    """Bounds that join two sections: the delay against the experiment, the plant's powers against Np."""
+    delay = cfg.perturbations.get("delay")
+    longest = int(delay.support_max())
+    steps = [("experiment.duration_s", cfg.steps)]
+    if cfg.tuning.duration_s is not None:
+        steps.append(("tuning.duration_s", int(round(cfg.tuning.duration_s / cfg.plant.Ts))))
+    field = "perturbations.delay" + {"fixed": "", "uniform": ".high", "choice": ".values"}[delay.dist]
+    _check(longest <= DELAY_MAX, field, f"<= {DELAY_MAX} samples (the delay line is unrolled in the rollout)", longest)
+    for name, n in steps:
+        _check(longest < n, field, f"< the {n} samples of the experiment ({name})", longest)
+    rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(cfg.plant.Ap, np.float64)))))
+    if rho > 1.0 and cfg.mpc.Np * math.log10(rho) > 300:
+        raise ConfigError(f"mpc.Np must be <= {int(300 / math.log10(rho))} for this plant: its largest pole "
+                          f"|p| = {rho:.6g} grows by |p|^Np, beyond float64 over {cfg.mpc.Np} samples")
+
+
+def plant_warnings(cfg: Config) -> list[str]:
+    """One-line warnings about an accepted config: a plant pole on or outside the unit circle."""
+    poles = np.linalg.eigvals(np.asarray(cfg.plant.Ap, np.float64))
+    rho = float(np.max(np.abs(poles)))
+    if rho >= 1.0:
+        return [f"plant.Ap has a pole with |p| = {rho:.6g} >= 1: the open-loop plant is not stable (an integrating "
+                "plant's identified model can be marginal; check plant.Ap)"]
+    return []
 
 
 def _check_rate_feasible(cfg: Config) -> None:
@@ -958,27 +1022,48 @@ def _check_rate_feasible(cfg: Config) -> None:
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     """Read, override (``section.key=VALUE``) and validate a TOML config file."""
+    shown = _show(path)
+    if str(path) == "":
+        raise ConfigError("the config file name is empty")
     path = Path(path)
     try:
-        text = path.read_text()
+        with open(path, "rb") as f:
+            data = f.read(CONFIG_MAX_BYTES + 1)
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
+        raise ConfigError(f"{shown}: no such config file") from None
     except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, expected a TOML config file") from None
+        raise ConfigError(f"{shown}: is a directory, expected a TOML config file") from None
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+        raise ConfigError(f"{shown}: cannot read ({exc.strerror})") from None
+    if len(data) > CONFIG_MAX_BYTES:
+        raise ConfigError(f"{shown}: larger than {CONFIG_MAX_BYTES // 2**20} MiB, not a config file")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{shown}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                          "a TOML config must be UTF-8") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+        raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{shown}: TOML syntax error: arrays or tables nested too deeply") from None
     raw = apply_overrides(raw, overrides or [])
     return parse_config(raw, source=str(path))
+
+
+def _show(p) -> str:
+    """A path for a one-line message: as given, or escaped if it holds a control character."""
+    s = str(p)
+    return s if s.isprintable() else repr(s)[1:-1]
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     """Return a copy of ``raw`` with ``section.key=VALUE`` overrides (VALUE in TOML syntax)."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
     for item in overrides:
+        if "\n" in item or "\r" in item:
+            raise ConfigError(f"--set {item!r}: the value must be one line (a single TOML value)")
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected section.key=VALUE")
         lhs, rhs = item.split("=", 1)
@@ -987,10 +1072,15 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {item!r}: the field must be section.key")
         section, key = parts
         try:
-            value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+            table = tomllib.loads(f"v = {rhs.strip()}")
         except tomllib.TOMLDecodeError:
             # A bare word is taken as a string, so --set experiment.dtype=float32 works.
-            value = rhs.strip()
+            table = {"v": rhs.strip()}
+        except RecursionError:
+            raise ConfigError(f"--set {lhs.strip()}: the value is nested too deeply") from None
+        if set(table) != {"v"}:  # one value, nothing smuggled in after it
+            raise ConfigError(f"--set {item!r}: VALUE must be a single TOML value")
+        value = table["v"]
         sec = out.setdefault(section, {})
         if not isinstance(sec, dict):
             raise ConfigError(f"--set {item!r}: {section} is not a section")
