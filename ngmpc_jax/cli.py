@@ -1,8 +1,9 @@
 """The ``ngmpc`` command: argparse -> config -> library call -> files. No maths here.
 
-Every error a user can cause (a bad config field, a missing file, a bad flag)
-is printed as one line on stderr and exits with code 2, with nothing
-half-written.
+Every error a user can cause (a bad config field, a missing file, a bad flag, an
+unusable ``--out``) is printed as one line on stderr and exits with code 2, with nothing
+half-written: flags, the config and ``--out`` are all checked before the work starts.
+SIGINT and SIGTERM print one line and exit with 130 and 143 (:mod:`ngmpc_jax.signals`).
 """
 
 from __future__ import annotations
@@ -12,16 +13,37 @@ import csv
 import io
 import json
 import sys
+import threading
 from pathlib import Path
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
 
+# Bounds of the command-line counts; each keeps a run's memory and time bounded.
+SEED_LIMIT = 2**32            # seeds are NumPy SeedSequence / JAX PRNG words: [0, 2^32)
+MAX_SCENARIOS = 10_000_000    # montecarlo --n, export --montecarlo: every scenario's metrics, perturbation values
+#                               and its scenarios.csv row (~0.5 KB) stay in memory until written: 1e7 is ~5 GB
+#                               of CSV text, 8 minutes at the 1e6-in-46-s of the benchmark (README)
+MAX_IDENTIFY_SAMPLES = 1_000_000  # identify --samples: 500x the paper's 2000; the regressor, the CSV and the
+#                                   plot hold every sample
+MAX_TRAJECTORY_SAMPLES = 10_000_000  # simulate --out / --trajectory keep y and u of every sample of every
+#                                      distance (~60 bytes per sample in trajectories.csv: 0.6 GB)
+MAX_ENVELOPE_VALUES = 100_000_000  # the Monte Carlo envelope keeps scenarios x distances x samples of y (float64:
+#                                    0.8 GB)
+MAX_DISTANCE_FLAGS = 1000     # --distance, like experiment.distances_mm: each distance multiplies every batch
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's own convention too)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _add_out(p: argparse.ArgumentParser, help: str, required: bool = True) -> None:
+    p.add_argument("--out", metavar="DIR", required=required, help=help + "; DIR must not exist, be empty or hold an "
+                   "earlier output of this command (see --overwrite)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace DIR even if it holds other files (never a regular file or a symbolic link)")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -49,15 +71,16 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="step distance in mm (repeatable; default: experiment.distances_mm)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.add_argument("--trajectory", action="store_true", help="include y_mm and u_pwm arrays in the JSON")
-    p.add_argument("--out", metavar="DIR", help="write trajectories.csv, metrics.json and step_response.png")
+    _add_out(p, "write trajectories.csv, metrics.json and step_response.png", required=False)
     p = sub.add_parser("montecarlo", help="robustness Monte Carlo over perturbed plants")
     _add_common(p)
     p.add_argument("--gains", metavar="FILE",
                    help="take k, e_max, R, alpha and the observer poles from this config (e.g. a tuned.toml)")
     p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "cmpc", "pi", "pfc-o"])
-    p.add_argument("--n", type=int, default=1000, help="number of perturbed scenarios (default 1000)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", metavar="DIR", required=True)
+    p.add_argument("--n", type=int, default=1000,
+                   help=f"number of perturbed scenarios, in [1, {MAX_SCENARIOS:,}] (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws, in [0, 2^32)")
+    _add_out(p, "write summary.json, scenarios.csv, histograms.png, envelope.png and failures.png")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host runs; see the README)")
     p.add_argument("--no-progress", action="store_true")
@@ -66,37 +89,36 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.add_argument("--controller", default="ng-cmpc", choices=["ng-cmpc", "pi", "pfc-o"],
                    help="pi (kp, ki) and pfc-o (clrt_s) are tuned with the same batch, objective and optimiser")
-    p.add_argument("--out", metavar="DIR", required=True,
-                   help="write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
+    _add_out(p, "write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("grid", help="grid or random search of the tuned parameters ([tuning.grid]), Pareto front")
     _add_common(p)
-    p.add_argument("--out", metavar="DIR", required=True, help="write grid.csv, pareto.csv and pareto.png")
+    _add_out(p, "write grid.csv, pareto.csv and pareto.png")
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
     _add_common(p)
-    p.add_argument("--out", metavar="DIR", required=True,
-                   help="write gains.json, ngmpc_controller.h/.c and ngmpc_gains.m")
-    p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false")
+    _add_out(p, "write gains.json, ngmpc_controller.h/.c and ngmpc_gains.m")
+    p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false "
+                   "(to replace an output folder, see --overwrite)")
     p.add_argument("--montecarlo", type=int, default=0, metavar="N",
-                   help="run N perturbed scenarios first and record the failure rate (default: none)")
-    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo)")
+                   help=f"run N perturbed scenarios first (N <= {MAX_SCENARIOS:,}) and record the failure rate "
+                        "(default: none)")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo), in [0, 2^32)")
 
     p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
     _add_common(p)
-    p.add_argument("--out", metavar="DIR", required=True,
-                   help="write table2.csv, figure6_knl.png, figure8_step_<mm>.png, report.md, paper_calibrated.toml")
+    _add_out(p, "write table2.csv, figure6_knl.png, figure8_step_<mm>.png, report.md, paper_calibrated.toml")
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
 
     p = sub.add_parser("identify", help="identify ARX(3) on the physics plant as the paper did (section 3)")
     _add_common(p)
-    p.add_argument("--out", metavar="DIR", required=True,
-                   help="writes identified.toml, identification.json, identification.csv, identification.png")
-    p.add_argument("--samples", type=int, default=2000, help="excitation samples (default 2000, as the paper)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the step sequence")
+    _add_out(p, "writes identified.toml, identification.json, identification.csv, identification.png")
+    p.add_argument("--samples", type=int, default=2000,
+                   help=f"excitation samples, in [100, {MAX_IDENTIFY_SAMPLES:,}] (default 2000, as the paper)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the step sequence, in [0, 2^32)")
     p.add_argument("--nb", type=int, default=1, help="numerator terms (default 1: the form of eq. 1)")
     p.add_argument("--nk", type=int, default=3, help="input delay in samples (default 3: the form of eq. 1)")
 
@@ -108,14 +130,11 @@ def _build_parser() -> argparse.ArgumentParser:
 def _cmd_export(args, cfg) -> None:
     from . import __version__
     from .codegen import c_header, c_source, matlab_script
-    from .config import ConfigError
     from .design import params_from_config
     from .export import gain_document
     from .gainfile import check_document, dumps
     from .io import atomic_dir
 
-    if args.montecarlo < 0:
-        raise ConfigError(f"--montecarlo must be >= 0, got {args.montecarlo}")
     params = params_from_config(cfg)
     mc = None
     if args.montecarlo:
@@ -340,10 +359,6 @@ def _cmd_montecarlo(args, cfg) -> None:
     from .config import ConfigError
     from .experiment import montecarlo_params
 
-    if args.n < 1:
-        raise ConfigError(f"--n must be >= 1, got {args.n}")
-    if not 0 <= args.seed < 2**32:
-        raise ConfigError(f"--seed must be in [0, 2^32), got {args.seed}")
     if args.distributed:
         import jax
 
@@ -466,10 +481,6 @@ def _cmd_identify(args, cfg) -> None:
     from .plotting import plot_identification
     from .scenarios import simulated_plant
 
-    if args.samples < 100:
-        raise ConfigError(f"--samples must be >= 100, got {args.samples}")
-    if not (1 <= args.nb and 1 <= args.nk and args.nk + args.nb - 1 <= 3):
-        raise ConfigError(f"--nb and --nk must satisfy 1 <= nk and nk + nb - 1 <= 3 (ARX(3)), got nb={args.nb}, nk={args.nk}")
     if cfg.plant.kind != "physics":
         print(f"note: {cfg.source} has plant.kind = 'arx'; identifying the physics plant of its [physics_plant] section")
     idf = identify(simulated_plant(_physics(cfg)), Excitation(samples=args.samples, seed=args.seed), args.nb, args.nk)
@@ -510,26 +521,128 @@ _COMMANDS = {"identify": _cmd_identify, "design": _cmd_design, "simulate": _cmd_
              "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export, "reproduce-paper": _cmd_reproduce}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _build_parser()
-    args = parser.parse_args(argv)
+def _check_flags(args) -> None:
+    """The flags, before the config is read and before any work: ConfigError naming the flag."""
+    from .config import ConfigError
+
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed < SEED_LIMIT:
+        raise ConfigError(f"--seed must be in [0, 2^32), got {seed}")
+    if args.command == "montecarlo" and not 1 <= args.n <= MAX_SCENARIOS:
+        raise ConfigError(f"--n must be in [1, {MAX_SCENARIOS:,}] (every scenario's results are kept in memory), "
+                          f"got {args.n}")
+    if args.command == "export" and not 0 <= args.montecarlo <= MAX_SCENARIOS:
+        raise ConfigError(f"--montecarlo must be in [0, {MAX_SCENARIOS:,}] (0: none), got {args.montecarlo}")
+    if args.command == "identify":
+        if not 100 <= args.samples <= MAX_IDENTIFY_SAMPLES:
+            raise ConfigError(f"--samples must be in [100, {MAX_IDENTIFY_SAMPLES:,}], got {args.samples}")
+        if not (1 <= args.nb and 1 <= args.nk and args.nk + args.nb - 1 <= 3):
+            raise ConfigError(f"--nb and --nk must satisfy 1 <= nk and nk + nb - 1 <= 3 (ARX(3)), got nb={args.nb}, "
+                              f"nk={args.nk}")
+    if args.command == "simulate" and args.distances and len(args.distances) > MAX_DISTANCE_FLAGS:
+        raise ConfigError(f"--distance may be given at most {MAX_DISTANCE_FLAGS} times, got {len(args.distances)}")
+
+
+def _check_with_config(args, cfg) -> None:
+    """What the flags and the config allow together (memory bounds), before any work."""
+    from .config import ConfigError
+
+    n_dist = len(cfg.experiment.distances_mm)
+    if args.command == "simulate" and (args.out is not None or args.trajectory):
+        n = len(args.distances or cfg.experiment.distances_mm) * cfg.steps
+        if n > MAX_TRAJECTORY_SAMPLES:
+            raise ConfigError(f"experiment.duration_s: {cfg.steps} samples x {n // cfg.steps} distances = {n} samples "
+                              f"of trajectory, more than simulate keeps ({MAX_TRAJECTORY_SAMPLES:,}); shorten the "
+                              "experiment or give fewer distances")
+    n_mc = {"montecarlo": getattr(args, "n", 0), "export": getattr(args, "montecarlo", 0),
+            "tune": cfg.tuning.holdout_n if getattr(args, "controller", None) == "ng-cmpc" else 0}.get(args.command, 0)
+    env = min(n_mc, cfg.montecarlo.envelope_scenarios)
+    if env and env * n_dist * cfg.steps > MAX_ENVELOPE_VALUES:
+        most = max(MAX_ENVELOPE_VALUES // (n_dist * cfg.steps), 0)
+        raise ConfigError(f"montecarlo.envelope_scenarios must be <= {most} for {n_dist} distances of {cfg.steps} "
+                          f"samples (the envelope keeps scenarios x distances x samples <= {MAX_ENVELOPE_VALUES:,} "
+                          f"values), got {cfg.montecarlo.envelope_scenarios}")
+
+
+def _one_line(exc) -> str:
+    msg = str(exc)
+    return msg if msg.isprintable() else "".join(c if c.isprintable() else repr(c)[1:-1] for c in msg)
+
+
+def _run(args) -> int:
+    """The command after parsing: checks, then the work; the exit code."""
     if args.command == "verify":  # a gain file, not a config; NumPy and piqp only
-        return _verify(args.file)
+        return _run_verify(args.file)
     from .hostdevices import use_host_devices
 
     use_host_devices()
-    from .config import ConfigError, load_config
+    from .config import ConfigError, load_config, plant_warnings
+    from .io import OutputError, reserve
 
+    out = None
     try:
+        _check_flags(args)
         cfg = load_config(args.config, args.overrides)
+        _check_with_config(args, cfg)
+        if getattr(args, "out", None) is not None:  # checked and its temporary folder made before the work
+            out = reserve(args.out, command=args.command, overwrite=args.overwrite)
         _COMMANDS[args.command](args, cfg)
-    except ConfigError as exc:
-        print(f"ngmpc {args.command}: error: {exc}", file=sys.stderr)
+    except (ConfigError, OutputError) as exc:
+        print(f"ngmpc {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"ngmpc {args.command}: interrupted", file=sys.stderr)
+        print(f"ngmpc {args.command}: interrupted (SIGINT)", file=sys.stderr)
         return 130
+    finally:
+        if out is not None and not out.committed:
+            out.discard()
+    for w in plant_warnings(cfg):  # after the work: a failed command prints its one error line only
+        print(f"ngmpc {args.command}: warning: {w}", file=sys.stderr)
     return 0
+
+
+GAIN_FILE_MAX_BYTES = 64 * 2**20  # a gain file is ~100 kB; refuse to read /dev/zero or a stray archive
+
+
+def _run_verify(path: str) -> int:
+    import os
+    import stat
+
+    from .io import show_path
+
+    def fail(why):
+        print(f"ngmpc verify: error: {show_path(path) or repr(path)}: {why}", file=sys.stderr)
+        return EXIT_USAGE
+
+    if path == "":
+        return fail("the file name is empty")
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return fail("no such file")
+    except OSError as exc:
+        return fail(f"cannot read ({exc.strerror})")
+    if not stat.S_ISREG(st.st_mode):
+        return fail("not a regular file")
+    if st.st_size > GAIN_FILE_MAX_BYTES:
+        return fail(f"too large for a gain file ({st.st_size} bytes; at most {GAIN_FILE_MAX_BYTES})")
+    try:
+        return _verify(path)
+    except RecursionError:
+        return fail("nested too deeply to be a gain file")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``ngmpc`` command. Run as a program (``argv`` None, main thread), SIGINT and SIGTERM
+    exit with one line and 130 / 143 (:mod:`ngmpc_jax.signals`); called with ``argv`` (the
+    tests), it runs in the caller's thread and Ctrl-C gives KeyboardInterrupt's 130."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if argv is None and threading.current_thread() is threading.main_thread():
+        from .signals import run_guarded
+
+        return run_guarded(lambda: _run(args), f"ngmpc {args.command}")
+    return _run(args)
 
 
 if __name__ == "__main__":  # pragma: no cover

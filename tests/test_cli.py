@@ -83,7 +83,9 @@ def test_simulate_out_folder(capsys, tmp_path):
     out = tmp_path / "paper"
     rc, stdout, err = run(capsys, "simulate", PAPER, "--out", out)
     assert rc == 0, err
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "step_response.png", "trajectories.csv"]
+    assert sorted(p.name for p in out.iterdir()) == [".ngmpc-output.json", "metrics.json", "step_response.png",
+                                                     "trajectories.csv"]
+    assert json.loads((out / ".ngmpc-output.json").read_text())["command"] == "simulate"
     m = json.loads((out / "metrics.json").read_text())
     assert [r["distance_mm"] for r in m["results"]] == [50.0, 100.0, 150.0]
     lines = (out / "trajectories.csv").read_text().splitlines()
