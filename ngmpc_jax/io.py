@@ -119,8 +119,8 @@ class OutputDir:
         self._made: list[Path] = []   # missing parents created here (removed again on failure)
         self._check_path()
         self._check_existing()
-        self._create()
-        with _lock:
+        with _lock:  # made and registered at once: a signal's cleanup_all sees all or none of it
+            self._create()
             _active[self.path] = self
 
     def _fail(self, why: str) -> OutputError:
@@ -286,13 +286,19 @@ def cleanup_all(timeout: float = 30.0) -> None:
             _lock.release()
 
 
+# Errors of the file system, not of the program, while the files are written: one line, not a traceback.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EACCES, errno.EPERM, errno.EFBIG,
+                 errno.ENAMETOOLONG}
+
+
 @contextlib.contextmanager
 def atomic_dir(out: str | Path, *, command: str | None = None, overwrite: bool = False):
     """Yield a temporary folder beside ``out``; on success it replaces ``out``.
 
     Uses the reservation of :func:`reserve` for ``out`` if there is one (the CLI makes it
     before the work starts), otherwise checks ``out`` now (see the module's rules). On any
-    exception the temporary folder is removed and ``out`` is untouched.
+    exception the temporary folder is removed and ``out`` is untouched; a full disk or a
+    read-only file system while writing raises :class:`OutputError`.
     """
     key = Path(os.path.abspath(os.fspath(out))) if os.fspath(out) else None
     with _lock:
@@ -301,6 +307,11 @@ def atomic_dir(out: str | Path, *, command: str | None = None, overwrite: bool =
         od = OutputDir(out, command=command, overwrite=overwrite)
     try:
         yield od.tmp
+    except OSError as exc:
+        od.discard()
+        if exc.errno in _WRITE_ERRNOS:
+            raise od._fail(f"cannot write the output ({exc.strerror}); nothing was written") from None
+        raise
     except BaseException:
         od.discard()
         raise

@@ -373,6 +373,23 @@ def test_failure_after_reservation_leaves_nothing(capsys, here, monkeypatch):
     assert snapshot(here) == before
 
 
+def test_disk_full_while_writing(capsys, here, monkeypatch):
+    """ENOSPC in the write phase (after the work): one line naming --out, nothing left, the earlier output kept."""
+    _earlier(here / "o", "simulate")
+    before = snapshot(here)
+    real = Path.write_text
+
+    def full(self, *a, **kw):
+        if self.name == "trajectories.csv":
+            raise OSError(28, "No space left on device", str(self))
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    line = refused(*run(capsys, "simulate", PAPER, *SMALL, "--out", "o")[::2], "No space left on device")
+    assert line.startswith("ngmpc simulate: error: --out o: cannot write the output")
+    assert snapshot(here) == before
+
+
 def test_replacement_falls_back_and_restores(here, monkeypatch):
     """Without renameat2's exchange the old output is renamed aside and deleted; if the second rename
     fails, the old output is put back and nothing is left."""
@@ -505,7 +522,7 @@ MC = ["montecarlo", PAPER, "--n", "100000", "--no-progress"]
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_during_montecarlo(tmp_path, sig):
-    line = _interrupt(tmp_path, MC, sig)
+    line = _interrupt(tmp_path, MC, sig, after=3.0)   # JAX imported and compiling or running by then
     assert line == f"ngmpc montecarlo: interrupted ({signal.Signals(sig).name})"
 
 
@@ -552,3 +569,27 @@ def test_signal_while_replacing_an_earlier_output(tmp_path):
     assert len((parent / "out" / "scenarios.csv").read_text().splitlines()) == 17
     if proc.returncode == 143 and snapshot(parent) != old:
         assert "interrupted (SIGTERM)" in err   # it was signalled during the rename: the new output is complete
+
+
+@pytest.mark.slow
+def test_inherited_ignored_sigint_stays_ignored(tmp_path):
+    """Started with SIGINT ignored (nohup, a shell's background job): Ctrl-C does not stop it, SIGTERM does."""
+    parent = tmp_path / "runs"
+    parent.mkdir()
+    ign = _DFL.replace("signal.SIG_DFL", "signal.SIG_IGN")
+    proc = subprocess.Popen([sys.executable, "-c", ign, *map(str, MC), "--out", str(parent / "out")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert _wait_for(lambda: bool(_temps(parent)) or proc.poll() is not None)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    refused(proc.returncode, err, "ngmpc montecarlo: interrupted (SIGTERM)", 143)
+    assert list(parent.iterdir()) == []
