@@ -345,8 +345,9 @@ def _primaries(doc: dict) -> dict:
     m = _int("mpc.n_constrained", mp["n_constrained"])
     _rule(1 <= m <= min(Np, 50), "mpc.n_constrained", f"in [1, {min(Np, 50)}]", m)
     u_min, u_max = _num("mpc.u_min", mp["u_min"]), _num("mpc.u_max", mp["u_max"])
-    _rule(-PWM_LIMIT <= u_min < 0 < u_max <= PWM_LIMIT, "mpc.u_min",
-          f"in [-{PWM_LIMIT:g}, 0) with mpc.u_max in (0, {PWM_LIMIT:g}] (the 8-bit PWM)", [u_min, u_max])
+    _rule(-PWM_LIMIT <= u_min <= 0 <= u_max <= PWM_LIMIT and u_min < u_max, "mpc.u_min",
+          f"in [-{PWM_LIMIT:g}, 0] with mpc.u_max in [0, {PWM_LIMIT:g}] and u_min < u_max (the 8-bit PWM)",
+          [u_min, u_max])
     rate = {}
     for k_, sign in (("du_min", -1), ("du_max", 1)):
         if mp[k_] is None:

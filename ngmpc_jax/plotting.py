@@ -50,7 +50,11 @@ def plot_histograms(path, metrics: dict, names, title: str) -> None:
     for ax, name in zip(np.atleast_1d(axes), names):
         x = np.asarray(metrics[name]).ravel()
         x = x[np.isfinite(x)]
-        ax.hist(x, bins=50, color="tab:blue", alpha=0.8)
+        if x.size and np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
+            # (nearly) one value, e.g. max |u| = 255 everywhere: one bar, not 50 bins inside round-off
+            ax.hist(x, bins=1, range=(float(x[0]) - 0.5, float(x[0]) + 0.5), color="tab:blue", alpha=0.8)
+        else:
+            ax.hist(x, bins=50, color="tab:blue", alpha=0.8)
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle(title)

@@ -343,7 +343,7 @@ def test_verify_refuses_hostile_text_in_one_line(tmp_path, name, text, message):
 
 
 def test_verify_refuses_a_folder_and_a_missing_file(tmp_path):
-    for path, message in ((tmp_path, "is a directory"), (tmp_path / "none.json", "no such file")):
+    for path, message in ((tmp_path, "not a regular file"), (tmp_path / "none.json", "no such file")):
         p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(path)], capture_output=True,
                            text=True, cwd=ROOT)
         assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1

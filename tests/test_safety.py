@@ -116,3 +116,20 @@ def test_the_command_never_passes_a_limit_by_rounding():
                      steps=400, Ts=0.01, trajectories=True, dtype="float32")
     us = np.asarray(res.us)
     assert np.max(np.abs(us)) <= np.float32(cfg.mpc.u_max)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_montecarlo_on_the_physics_plant_never_reports_rounding_as_a_violation(tmp_path, dtype, capsys):
+    """float32: max |u| was 255.00001525878906 (one rounding step) and failed as constraint_violated;
+    float64: the histogram of a constant max |u| crashed ("Too many bins for data range")."""
+    from ngmpc_jax.cli import main
+
+    out = tmp_path / "mc"
+    rc = main(["montecarlo", str(PAPER.parent / "physics.toml"), "--n", "24", "--seed", "3", "--out", str(out),
+               "--no-progress", "--set", "experiment.duration_s=2", "--set", f'montecarlo.dtype="{dtype}"'])
+    _, err = capsys.readouterr()
+    assert rc == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["failures"]["constraint_violated"] == 0
+    assert s["metrics"]["max_abs_u_pwm"]["max"] <= 255.0
+    assert (out / "histograms.png").stat().st_size > 0

@@ -100,7 +100,7 @@ def _params(prob: TuningProblem, pts: dict) -> Params:
 
 def _evaluator(prob: TuningProblem):
     cfg = prob.cfg
-    u_lim = max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)) + 1e-6
+    u_lim = max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max))  # exact: the controller clips u itself
     T = prob.steps * cfg.plant.Ts
     nd = prob.batch.n_distances
     os_lim = cfg.montecarlo.overshoot_limit_pct

@@ -106,7 +106,9 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
         "not_settled": np.isnan(metrics["settling_time_s"]).any(axis=1),
         "non_finite": ~finite,
         "overshoot": (metrics["overshoot_pct"] > cfg.montecarlo.overshoot_limit_pct).any(axis=1),
-        "constraint_violated": (metrics["max_abs_u_pwm"] > max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)) + 1e-6).any(axis=1),
+        # exact: the controller clips u itself, so even float32 never passes the limit as float32 holds it
+        "constraint_violated": (metrics["max_abs_u_pwm"] > np.asarray(max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)),
+                                                                       metrics["max_abs_u_pwm"].dtype)).any(axis=1),
         "hunting": (metrics["peak_to_peak_mm"] > cfg.montecarlo.hunting_limit_mm).any(axis=1),
     }
 
