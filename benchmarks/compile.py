@@ -30,8 +30,8 @@ def _one(what: str, config: str) -> dict:
     cfg = ng.load_config(config)
     if what == "rollout":
         def call():
-            r = ng.rollout(ng.params_from_config(cfg), cfg.experiment.distances_mm, ng.plant_from_config(cfg.plant),
-                           static=ng.static_from_config(cfg), steps=cfg.steps, Ts=cfg.plant.Ts)
+            r = ng.rollout(ng.LoopSpec.from_config(cfg, dtype="float64"), ng.params_from_config(cfg),
+                           cfg.experiment.distances_mm, ng.plant_from_config(cfg.plant))
             jax.block_until_ready(r.metrics)
     else:
         from tuning.problem import make_problem

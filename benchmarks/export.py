@@ -3,7 +3,7 @@
     python -m benchmarks.export --json
 
 exports ``configs/paper.toml`` as is (``n_constrained = 1``: the exact clip) and with
-``n_constrained = 3`` and rate limits (the active-set QP), builds each controller with
+``n_constrained = 3`` and rate limits (the dual active-set QP), builds each controller with
 ``gcc -std=c99 -O2`` and times ``ngmpc_step`` over the test vectors, repeated ``--repeats``
 times (``ngmpc_init`` before each pass), with ``clock_gettime``; then times
 :func:`ngmpc_jax.gainfile.load` (everything ``ngmpc verify`` does). Prints one JSON line with
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     import ngmpc_jax as ng
-    from ngmpc_jax.codegen import c_header, c_source
+    from ngmpc_jax.codegen import c_files
     from ngmpc_jax.export import gain_document
     from ngmpc_jax.gainfile import dumps, load
 
@@ -97,8 +97,8 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             d = Path(tmp)
             (d / "gains.json").write_text(dumps({k: v for k, v in doc.items() if k != "sha256"}))
-            (d / "ngmpc_controller.h").write_text(c_header(doc))
-            (d / "ngmpc_controller.c").write_text(c_source(doc))
+            for fname, text in c_files(doc).items():
+                (d / fname).write_text(text)
             (d / "bench.c").write_text(HARNESS)
             subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-D_POSIX_C_SOURCE=199309L",
                             "bench.c", "ngmpc_controller.c", "-o", "bench", "-lm"], cwd=d, check=True)

@@ -44,8 +44,8 @@ def main(argv=None) -> int:
     dist = jnp.linspace(5.0, cfg.plant.stroke_mm, args.batch)
 
     def run():
-        res = ng.rollout(params, dist, plant, static=static, steps=args.steps, Ts=cfg.plant.Ts,
-                         dtype=args.dtype, smooth=args.smooth)
+        res = ng.rollout(ng.LoopSpec("ng-cmpc", static, args.steps, cfg.plant.Ts, dtype=args.dtype, smooth=args.smooth),
+                         params, dist, plant)
         jax.block_until_ready(res.metrics)
 
     t0 = time.perf_counter()

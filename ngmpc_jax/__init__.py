@@ -20,7 +20,8 @@ _EXPORTS = {
     "SmoothMetrics": "metrics", "StepMetrics": "metrics", "step_metrics_np": "metrics",
     "Plant": "model", "augment": "model", "plant_from_config": "model",
     "k_nl": "nonlinear_gain", "k_nl_max": "nonlinear_gain",
-    "RolloutResult": "closed_loop", "rollout": "closed_loop", "rollout_jit": "closed_loop",
+    "RolloutResult": "closed_loop", "rollout": "closed_loop", "rollout_jit": "closed_loop", "LoopSpec": "loop",
+    "controllers": None,
     "RealtimeController": "realtime",
 }
 
@@ -29,7 +30,10 @@ __all__ = sorted(_EXPORTS) + ["__version__"]
 
 def __getattr__(name: str):
     if name in _EXPORTS:
-        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        if _EXPORTS[name] is None:  # a subpackage
+            value = importlib.import_module(f".{name}", __name__)
+        else:
+            value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'ngmpc_jax' has no attribute {name!r}")

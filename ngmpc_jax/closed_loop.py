@@ -1,30 +1,29 @@
-"""The closed loop of plant, observer and NG-CMPC, run by ``jax.lax.scan``, batched and jitted.
+"""The one closed-loop harness: any controller of the registry against any plant, batched,
+padded, sharded, checkpointed, with streaming metrics.
 
-One scenario is a step of ``r = distance_mm`` from rest (plant state, observer
-state and ``u(-1)`` all zero) for ``steps`` samples of ``Ts`` s. At sample k
-(see :mod:`ngmpc_jax.controller` for the controller's part):
+One scenario is a step of ``r = distance_mm`` from rest (plant state, controller state
+and ``u(-1)`` all zero) for ``loop.steps`` samples of ``loop.Ts`` s. At sample k::
 
-    y(k)    = Cp xp(k)                         measured, mm
-    u(k)    = controller(y(k), r)              PWM counts, applied over [k Ts, (k+1) Ts)
-    xp(k+1) = Ap xp(k) + Bp u(k)               (simulated in the incremental realisation
-                                                of :class:`ngmpc_jax.model.PlantState`)
+    y(k)    = measure(plant)                   the rod position, quantised and noisy, mm
+    u(k)    = controller.step(y(k), r)         PWM counts, applied over [k Ts, (k+1) Ts)
+    plant   <- plant.step(u(k))                (:mod:`ngmpc_jax.plants`: the identified model
+                                                with perturbations, or the physics plant)
 
-The batch is formed once, here: ``distances_mm`` has shape ``(B,)`` and each
-leaf of ``params`` is either unbatched (one parameter set for all scenarios)
-or has a leading axis of size ``B``. The design (Omega, Psi, K_mpc, K_obs) is
-computed inside the traced function in float64 from ``design_plant`` (the
-nominal model; defaults to ``plant``) and cast to the rollout ``dtype``.
+The batch is formed once, here: ``distances_mm`` has shape ``(B,)`` and each leaf of
+``params`` is either unbatched (one parameter set for all scenarios) or has a leading axis
+of size ``B`` (:meth:`~ngmpc_jax.controllers.base.Controller.batched`). The controller's
+design is computed inside the traced function in float64 from ``design_plant`` (the
+identified model; defaults to ``plant``) and cast to ``loop.dtype``.
 
 Metrics stream in the scan carry; ``(B, T)`` trajectories are stored only with
-``trajectories=True``.
+``loop.trajectories``. Metrics are of the rod's true position, not of the measurement.
 
-Precision: the controller (observer, law, QP, metrics) runs in the rollout
-``dtype``; the plant is always simulated in float64. The identified model's
-poles make ``1 - 1.869 + 0.9976 - 0.1284 = 0.0002``, so rounding ``Ap`` to
-float32 alone changes the plant's velocity gain by about 1e-4 relative, and
-simulating it in float32 would test a different plant (about 3e-3 mm off at
-150 mm); with a float64 plant a float32 rollout agrees with float64 to about
-1e-4 mm over 2000 samples (tested).
+Precision: the controller (observer, law, QP, metrics) runs in ``loop.dtype``; the plant is
+always simulated in float64. The identified model's poles make
+``1 - 1.869 + 0.9976 - 0.1284 = 0.0002``, so rounding ``Ap`` to float32 alone changes the
+plant's velocity gain by about 1e-4 relative, and simulating it in float32 would test a
+different plant (about 3e-3 mm off at 150 mm); with a float64 plant a float32 rollout agrees
+with float64 to about 1e-4 mm over 2000 samples (tested).
 """
 
 from __future__ import annotations
@@ -38,14 +37,11 @@ import jax
 import jax.numpy as jnp
 
 from . import metrics as _m
-from . import sharding
-from .controller import controller_init, controller_step
-from .design import Params, Static, make_design
-from . import plants
-from .model import Plant
+from . import plants, sharding
+from .loop import LoopSpec
 from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
 
-__all__ = ["RolloutResult", "rollout", "rollout_jit", "params_batched", "LANES"]
+__all__ = ["RolloutResult", "rollout", "rollout_jit", "LANES", "LoopSpec"]
 
 LANES = 8  # the scenario axis is padded to a multiple of this per device (see rollout)
 
@@ -61,25 +57,20 @@ _FLOAT_FIELDS = ("gain", "gain_extend", "gain_retract", "deadzone_extend", "dead
                  "coulomb", "encoder_mm", "noise_std_mm")
 
 
-def params_batched(params: Params) -> bool:
-    """True if ``params`` carries a leading batch axis."""
-    return jnp.ndim(params.k) == 1
-
-
 def _cast(tree, dtype):
     return jax.tree.map(lambda x: jnp.asarray(x).astype(dtype), tree)
 
 
-def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: Plant, *, static: Static,
-            steps: int, Ts: float, band: float, dtype, trajectories: bool, pstatic: PerturbationStatic,
-            smooth: bool, remat: int):
-    design = _cast(make_design(design_plant, params, static), dtype)
+def _single(params, r, plant, pert: Perturbation, design_plant, *, loop: LoopSpec, pstatic: PerturbationStatic):
+    ctrl, static = loop.controller, loop.static
+    dtype = jnp.dtype(loop.dtype)
+    steps, Ts = loop.steps, loop.Ts
+    design = _cast(ctrl.design(params, static, design_plant, Ts), dtype)
     p = _cast(params, dtype)
     pdt = jnp.dtype(jnp.float64)  # the plant is always simulated in float64 (module docstring)
     pl = plants.prepare(plant)
     pert = pert._replace(**{f: jnp.asarray(getattr(pert, f)).astype(pdt) for f in _FLOAT_FIELDS})
     r = jnp.asarray(r, dtype)
-    n_aug = len(design_plant.Ap) + 1
     ss = _m.ss_window_samples(Ts, steps)
     inv_q = encoder_inverse(pert.encoder_mm)  # once per scenario, not per sample
 
@@ -87,17 +78,17 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
         xp, cs, mc = carry
         y_rod = plants.output(pl, xp)
         y = perturbed_measure(pert, pstatic, y_rod, k, inv_q).astype(dtype)
-        cs, out = controller_step(design, p, static, cs, y, r)
-        u, du = out.u, out.du
-        xp = plants.step(pl, pert, pstatic, xp, u.astype(pdt))
-        # Metrics are of the rod's true position, not of the noisy measurement.
+        cs, out = ctrl.step(design, p, static, cs, y, r)
+        xp = plants.step(pl, pert, pstatic, xp, out.u.astype(pdt))
         y_true = y_rod.astype(dtype)
-        mc = _m.metrics_update(mc, y_true, u, du, r, Ts=Ts, band=band, steps=steps, ss_samples=ss, smooth=smooth)
-        return (xp, cs, mc), ((y_true, u) if trajectories else None)
+        mc = _m.metrics_update(mc, y_true, out.u, out.du, r, Ts=Ts, band=loop.band, steps=steps, ss_samples=ss,
+                               smooth=loop.smooth)
+        return (xp, cs, mc), ((y_true, out.u) if loop.trajectories else None)
 
-    init = (plants.init(pl, pstatic), controller_init(n_aug, dtype), _m.metrics_init(dtype))
+    init = (plants.init(pl, pstatic), ctrl.init(design, static, dtype), _m.metrics_init(dtype))
     ks = jnp.arange(steps, dtype=jnp.int32)
-    if remat and not trajectories and steps % remat == 0 and steps > remat:
+    remat = loop.remat
+    if remat and not loop.trajectories and steps % remat == 0 and steps > remat:
         # Checkpointed blocks of `remat` samples: reverse mode stores one carry per block and
         # recomputes each block's residuals during the backward pass (memory O(steps / remat)).
         block = jax.checkpoint(lambda c, kb: (jax.lax.scan(body, c, kb)[0], None))
@@ -106,37 +97,30 @@ def _single(params: Params, r, plant: Plant, pert: Perturbation, design_plant: P
     else:
         (_, _, mc), traj = jax.lax.scan(body, init, ks)
     exact, smooth = _m.metrics_finalize(mc, r, Ts=Ts, steps=steps, ss_samples=ss)
-    ys, us = traj if trajectories else (None, None)
+    ys, us = traj if loop.trajectories else (None, None)
     return RolloutResult(exact, smooth, ys, us)
 
 
-def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | None = None, *,
-            static: Static, steps: int, Ts: float, band: float = 0.02,
-            dtype: str = "float64", trajectories: bool = False, devices=None,
-            perturbation: Perturbation | None = None,
-            perturbation_static: PerturbationStatic | None = None, smooth: bool = True,
-            remat: int = 0) -> RolloutResult:
-    """Run ``B = len(distances_mm)`` closed-loop step responses. See the module docstring.
+def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
+            perturbation: Perturbation | None = None, perturbation_static: PerturbationStatic | None = None,
+            devices=None) -> RolloutResult:
+    """Run ``B = len(distances_mm)`` closed-loop step responses of ``loop``. See the module docstring.
 
-    ``devices`` (default: all of ``jax.devices()``) share the scenario axis;
-    the numbers do not depend on how many there are.
+    ``devices`` (default: all of ``jax.devices()``) share the scenario axis; the numbers do
+    not depend on how many there are.
 
-    ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with
-    displaced poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)``
-    leaves; ``design_plant``, the identified model, is then required); ``perturbation`` (each leaf ``(B,)``, see
-    :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the plant
-    step. Metrics are computed on the rod's true position. ``smooth=False`` skips the
-    smooth surrogates (left at zero), which cost transcendentals per sample.
-    ``remat = K > 0`` (dividing ``steps``) checkpoints the scan in blocks of ``K`` samples,
-    so that reverse-mode gradients store one loop state per block instead of every
-    sample's residuals (same numbers; see ``benchmarks/gradient.py``).
+    ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with displaced
+    poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)`` leaves;
+    ``design_plant``, the identified model, is then required); ``perturbation`` (each leaf
+    ``(B,)``, see :mod:`ngmpc_jax.perturbations`) with ``perturbation_static`` perturbs the
+    plant step.
 
-    Inputs are canonicalised to float64 arrays here, so that Python floats,
-    NumPy scalars and JAX arrays all hit the same compiled program; the
-    compiled entry point is :data:`rollout_jit`.
+    Inputs are canonicalised to float64 arrays here, so that Python floats, NumPy scalars
+    and JAX arrays all hit the same compiled program; the compiled entry point is
+    :data:`rollout_jit`.
     """
     f64 = jnp.float64
-    params = _cast(Params(*params), f64)
+    params = _cast(params, f64)
     distances_mm = jnp.atleast_1d(jnp.asarray(distances_mm, f64))
     B = distances_mm.shape[0]
     plant, design_plant = plants.canonical(plant, design_plant, B)
@@ -146,15 +130,13 @@ def rollout(params: Params, distances_mm, plant: Plant, design_plant: Plant | No
         perturbation_static = PerturbationStatic()
     elif perturbation_static is None:
         raise ValueError("perturbation_static is required with perturbation")
-    run = functools.partial(rollout_jit, static=static, steps=int(steps), Ts=float(Ts), band=float(band),
-                            dtype=str(jnp.dtype(dtype)), trajectories=bool(trajectories),
-                            pstatic=perturbation_static, smooth=bool(smooth), remat=int(remat))
+    run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     n_dev = len(jax.devices()) if devices is None else len(devices)
     local = n_dev == 1 or _is_tracer(distances_mm, params)
     n_pad = padding(B, 1 if local else n_dev)
     batched = {"distances": distances_mm, "perturbation": perturbation}
     shared = {"design_plant": design_plant}
-    (batched if params_batched(params) else shared)["params"] = params
+    (batched if loop.controller.batched(params) else shared)["params"] = params
     (batched if plants.batch_axis(plant) == 0 else shared)["plant"] = plant
     batched = sharding.pad_batch(batched, n_pad)
     if local:
@@ -188,16 +170,10 @@ def _is_tracer(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "steps", "Ts", "band", "dtype", "trajectories", "pstatic",
-                                             "smooth", "remat"))
-def rollout_jit(params: Params, distances_mm, plant: Plant, perturbation: Perturbation, design_plant: Plant, *,
-                static: Static, steps: int, Ts: float, band: float,
-                dtype: str, trajectories: bool, pstatic: PerturbationStatic, smooth: bool,
-                remat: int = 0) -> RolloutResult:
+@functools.partial(jax.jit, static_argnames=("loop", "pstatic"))
+def rollout_jit(params, distances_mm, plant, perturbation: Perturbation, design_plant, *, loop: LoopSpec,
+                pstatic: PerturbationStatic) -> RolloutResult:
     """The jitted core of :func:`rollout` (call that instead; it canonicalises inputs)."""
-    p_axis = 0 if params_batched(params) else None
-    plant_axis = plants.batch_axis(plant)
-    fn = functools.partial(_single, design_plant=design_plant, static=static,
-                           steps=steps, Ts=Ts, band=band, dtype=jnp.dtype(dtype),
-                           trajectories=trajectories, pstatic=pstatic, smooth=smooth, remat=remat)
-    return jax.vmap(fn, in_axes=(p_axis, 0, plant_axis, 0))(params, distances_mm, plant, perturbation)
+    p_axis = 0 if loop.controller.batched(params) else None
+    fn = functools.partial(_single, design_plant=design_plant, loop=loop, pstatic=pstatic)
+    return jax.vmap(fn, in_axes=(p_axis, 0, plants.batch_axis(plant), 0))(params, distances_mm, plant, perturbation)

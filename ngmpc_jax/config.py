@@ -1137,6 +1137,17 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     return out
 
 
+def replace(cfg: Config, changes: dict) -> Config:
+    """``cfg`` with ``{"section.key": value}`` edits, validated again (ConfigError names the key)."""
+    raw = config_to_dict(cfg)
+    for dotted, value in changes.items():
+        section, _, key = dotted.partition(".")
+        if section not in raw or not key:
+            raise ConfigError(f"{dotted}: not a section.key of the config")
+        raw[section][key] = value
+    return parse_config(raw, source=cfg.source)
+
+
 def config_to_dict(cfg: Config) -> dict:
     """The config as a plain TOML-ready dictionary (optional keys left out when unset)."""
     out: dict[str, dict] = {}

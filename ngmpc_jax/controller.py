@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from . import qp
 from ._soa import matvec
 from .design import Design, Params, Static
-from .nonlinear_gain import k_nl
+from .nonlinear_gain import scaled_error
 
 __all__ = ["ControllerState", "ControllerOutput", "controller_init", "controller_step", "scaled_state",
            "Y_INVALID", "R_INVALID", "R_CLAMPED", "QP_CUT"]
@@ -76,8 +76,7 @@ def controller_init(n_aug: int, dtype=jnp.float64) -> ControllerState:
 
 def scaled_state(xhat: tuple, r, k, e_max) -> tuple:
     """``(dxhat..., k_nl(e) e)`` with ``e = yhat - r`` (eq. 30)."""
-    e = xhat[-1] - r
-    return tuple(xhat[:-1]) + (k_nl(e, k, e_max) * e,)
+    return tuple(xhat[:-1]) + (scaled_error(xhat[-1] - r, k, e_max),)
 
 
 def controller_step(design: Design, params: Params, static: Static, state: ControllerState, y, r):

@@ -104,14 +104,12 @@ def make_design(plant: model.Plant, params: Params, static: Static) -> Design:
                   qp_data(Omega, Psi, L0, M, Mdu, static))
 
 
-def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
-    """Table-1 parameters from a config; ``controller="cmpc"`` (or ``"mpc"``) sets ``k = 0``."""
-    if controller not in ("ng-cmpc", "cmpc", "mpc"):
-        raise ValueError(f"controller must be 'ng-cmpc', 'cmpc' or 'mpc', got {controller!r}")
-    k = 0.0 if controller in ("cmpc", "mpc") else cfg.nonlinear_gain.k
+def params_from_config(cfg: Config) -> Params:
+    """The config's tunable numbers (Table 1 for ``configs/paper.toml``). The controllers of the
+    registry derive their variants from these (:mod:`ngmpc_jax.controllers.dmpc`: CMPC sets ``k = 0``)."""
     f = jnp.float64
     return Params(
-        k=jnp.asarray(k, f),
+        k=jnp.asarray(cfg.nonlinear_gain.k, f),
         e_max=jnp.asarray(cfg.nonlinear_gain.e_max, f),
         R=jnp.asarray(cfg.mpc.R, f),
         alpha=jnp.asarray(cfg.mpc.alpha, f),
@@ -119,15 +117,9 @@ def params_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Params:
     )
 
 
-def static_from_config(cfg: Config, *, controller: str = "ng-cmpc") -> Static:
-    """Shape-fixing settings; ``controller="mpc"`` (unconstrained Laguerre MPC) drops the input limits
-    from the law: the command is ``u(k-1) - K_mpc xs`` whatever its size (the linear plant has no
-    actuator limit, so ``max_abs_u_pwm`` shows what such a command would ask of the valves)."""
+def static_from_config(cfg: Config) -> Static:
+    """The config's shape-fixing settings, limits and safety ranges."""
     m = cfg.mpc
-    if controller == "mpc":
-        sf = cfg.safety_ranges()
-        return Static(Np=m.Np, N=m.N, n_constrained=1, u_min=-1e12, u_max=1e12, qp_iterations=m.qp_iterations,
-                      y_min=sf[0], y_max=sf[1], r_min=sf[2], r_max=sf[3])
     sf = cfg.safety_ranges()
     return Static(Np=m.Np, N=m.N, n_constrained=m.n_constrained, u_min=m.u_min,
                   u_max=m.u_max, du_min=m.du_min, du_max=m.du_max,

@@ -96,24 +96,22 @@ def design(Ap, Bp, Cp, *, alpha, N, Np, R, n_constrained, has_rate_limits, poles
             **dual_qp.prepare(Omega, Psi, G, L0)}
 
 
-def closed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, g: float = 1.0):
-    """``Acl(g)`` over ``z = [xp; xhat; u(k-1)]`` (:mod:`ngmpc_jax.stability`), ``(2n+2, 2n+2)``."""
-    Ap = np.asarray(Ap, np.float64)
-    Bp, Cp = np.asarray(Bp, np.float64).reshape(-1), np.asarray(Cp, np.float64).reshape(-1)
-    K = np.asarray(K_mpc, np.float64).copy()
-    K[-1] *= g
-    n, na = Ap.shape[0], A.shape[0]
-    Z = np.zeros((n + na + 1, n + na + 1))
-    du_row = np.concatenate([np.zeros(n), -K, [0.0]])
-    u_row = du_row.copy()
-    u_row[-1] = 1.0
-    Z[:n, :n] = Ap
-    Z[:n] += np.outer(Bp, u_row)
-    Z[n:n + na, :n] = np.outer(K_obs, Cp)
-    Z[n:n + na, n:n + na] = A - np.outer(K_obs, C)
-    Z[n:n + na] += np.outer(B, du_row)
-    Z[-1] = u_row
-    return Z
+def closed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, g=1.0, xp=np):
+    """``Acl(g)`` over ``z = [xp; xhat; u(k-1)]`` (:mod:`ngmpc_jax.stability` states the loop),
+    ``(2n+2, 2n+2)``. The one definition: :func:`ngmpc_jax.stability.closed_loop_matrix` calls it
+    with ``xp = jax.numpy`` (traced, differentiable), ``ngmpc verify`` with NumPy."""
+    Ap = xp.asarray(Ap)
+    n = Ap.shape[0]
+    na = n + 1
+    dt = Ap.dtype
+    Bp, Cp = xp.reshape(xp.asarray(Bp), (n, 1)), xp.reshape(xp.asarray(Cp), (1, n))
+    B, C, Ko = (xp.reshape(xp.asarray(x), s) for x, s in ((B, (na, 1)), (C, (1, na)), (K_obs, (na, 1))))
+    Kg = xp.asarray(K_mpc) * xp.concatenate([xp.ones((n,), dt), xp.reshape(xp.asarray(g, dt), (1,))])
+    du_row = xp.concatenate([xp.zeros((n,), dt), -Kg, xp.zeros((1,), dt)])
+    u_row = du_row + xp.concatenate([xp.zeros((n + na,), dt), xp.ones((1,), dt)])
+    xp_rows = xp.concatenate([Ap, xp.zeros((n, na + 1), dt)], axis=1) + Bp @ u_row[None, :]
+    xh_rows = xp.concatenate([Ko @ Cp, xp.asarray(A) - Ko @ C, xp.zeros((na, 1), dt)], axis=1) + B @ du_row[None, :]
+    return xp.concatenate([xp_rows, xh_rows, u_row[None, :]], axis=0)
 
 
 def spectral_radius(M) -> float:

@@ -14,18 +14,20 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from . import controllers
+from .closed_loop import rollout
 from .config import Config, ConfigError
 from .design import make_design, params_from_config, static_from_config
+from .loop import LoopSpec
 from .metrics import METRIC_NAMES
 from .model import plant_from_config
-from .scenarios import simulated_plant
 from .nonlinear_gain import k_nl_max
-from .closed_loop import rollout
+from .scenarios import simulated_plant
 from .stability import closed_loop_matrix, knl_stability_bound, perturbed_loop_stable, spectral_radius
 
-__all__ = ["design_summary", "simulate", "CONTROLLERS", "ENGINES"]
+__all__ = ["design_summary", "design_text", "simulate", "simulate_text", "trajectories_csv", "write_simulate_outputs",
+           "controller_params", "ENGINES"]
 
-CONTROLLERS = ("ng-cmpc", "cmpc", "mpc", "pi", "pfc-o")
 ENGINES = ("jax", "realtime")
 
 
@@ -102,12 +104,12 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
              trajectories: bool = False, engine: str = "jax") -> dict:
     """Run the step experiments; JSON-ready ``{"controller", "results": [...]}``.
 
-    ``engine="jax"`` runs the batched rollout; ``engine="realtime"`` runs the
-    NumPy + piqp :class:`~ngmpc_jax.realtime.RealtimeController` in a plain
-    loop against a NumPy plant. Both report the same metrics.
+    ``controller`` is a name of the registry (:mod:`ngmpc_jax.controllers`).
+    ``engine="jax"`` runs the batched rollout; ``engine="realtime"`` runs the NumPy + piqp
+    :class:`~ngmpc_jax.realtime.RealtimeController` in a plain loop against a NumPy plant
+    (for the controllers that have one). Both report the same metrics.
     """
-    if controller not in CONTROLLERS:
-        raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    ctrl = controllers.get(controller)
     if engine not in ENGINES:
         raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     dist = list(cfg.experiment.distances_mm if not distances_mm else distances_mm)
@@ -117,17 +119,13 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
     if engine == "realtime":
         if cfg.plant.kind == "physics":
             raise ConfigError("--engine realtime simulates the identified model only; plant.kind is 'physics'")
-        if controller in ("pi", "pfc-o", "mpc"):
-            raise ConfigError(f"--engine realtime runs NG-CMPC and CMPC only, not {controller}")
-        return _simulate_realtime(cfg, controller, dist, trajectories)
-    if controller in ("pi", "pfc-o"):
-        res = _baseline(cfg, controller, dist, trajectories)
-    else:
-        res = rollout(params_from_config(cfg, controller=controller), jnp.asarray(dist, jnp.float64),
-                      simulated_plant(cfg), plant_from_config(cfg.plant),
-                      static=static_from_config(cfg, controller=controller), steps=cfg.steps, Ts=cfg.plant.Ts,
-                      band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype,
-                      trajectories=trajectories)
+        if not ctrl.realtime:
+            raise ConfigError(f"--engine realtime runs {', '.join(controllers.names(realtime=True))} only, "
+                              f"not {controller}")
+        return _simulate_realtime(cfg, ctrl, dist, trajectories)
+    loop = LoopSpec.from_config(cfg, ctrl, trajectories=trajectories)
+    res = rollout(loop, ctrl.params(cfg), jnp.asarray(dist, jnp.float64), simulated_plant(cfg),
+                  plant_from_config(cfg.plant))
     results = []
     for i, r in enumerate(dist):
         row = {"distance_mm": float(r)}
@@ -140,54 +138,106 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
     return {"controller": controller, "results": results}
 
 
-def _baseline(cfg: Config, controller: str, dist: list, trajectories: bool):
-    from .baselines import baseline_rollout, pfc_params_from_config, pi_params_from_config
-
-    params = pi_params_from_config(cfg) if controller == "pi" else pfc_params_from_config(cfg)
-    return baseline_rollout(controller, params, jnp.asarray(dist, jnp.float64), simulated_plant(cfg),
-                            plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min,
-                            u_max=cfg.mpc.u_max, coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
-                            dtype=cfg.experiment.dtype, trajectories=trajectories)
-
-
-def _simulate_realtime(cfg: Config, controller: str, dist: list, trajectories: bool) -> dict:
+def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool) -> dict:
     from .metrics import step_metrics_np
     from .realtime import RealtimeController, simulate_plant_loop
 
     plant = plant_from_config(cfg.plant)
-    params = params_from_config(cfg, controller=controller)
-    static = static_from_config(cfg)
-    ctl = RealtimeController.from_design(make_design(plant, params, static), params, static)
+    params = ctrl.params(cfg)
+    static = ctrl.static(cfg)
+    rt = RealtimeController.from_design(ctrl.design(params, static, plant, cfg.plant.Ts), params, static)
     results = []
     for r in dist:
-        ys, us = simulate_plant_loop(ctl, cfg.plant.Ap, cfg.plant.Bp, cfg.plant.Cp, float(r), cfg.steps)
+        ys, us = simulate_plant_loop(rt, cfg.plant.Ap, cfg.plant.Bp, cfg.plant.Cp, float(r), cfg.steps)
         m = step_metrics_np(ys, us, float(r), cfg.plant.Ts, cfg.experiment.settling_band)
         row = {"distance_mm": float(r), **{k: _finite_or_none(v) for k, v in m.items()}}
         if trajectories:
             row["y_mm"] = ys.tolist()
             row["u_pwm"] = us.tolist()
         results.append(row)
-    return {"controller": controller, "results": results}
+    return {"controller": ctrl.name, "results": results}
 
 
-def montecarlo_params(cfg: Config, controller: str, gains_path: str | None):
-    """Controller parameters for a Monte Carlo run: the config's, or those of ``gains_path``.
-
-    ``gains_path`` is a config file (a tuned.toml, say); its ``nonlinear_gain``,
-    ``mpc.R``, ``mpc.alpha`` and ``observer.poles`` (or, for ``pi`` and ``pfc-o``, its ``[pi]``
-    or ``[pfc_o]``) are used with this config's plant, horizons and perturbations.
-    """
+def controller_params(cfg: Config, controller: str, gains_path: str | None = None):
+    """A controller's parameters: the config's, or those of another config ``gains_path`` (a
+    tuned.toml, say), run with this config's plant, horizons and perturbations."""
     from .config import load_config
 
-    src = cfg
-    if controller in ("pi", "pfc-o"):
-        from .baselines import pfc_params_from_config, pi_params_from_config
+    ctrl = controllers.get(controller)
+    if gains_path is None:
+        return ctrl.params(cfg)
+    src = load_config(gains_path)
+    if ctrl.certifiable and (src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np
+                             or len(src.observer.poles) != len(cfg.observer.poles)):
+        raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")
+    return ctrl.params(src)
 
-        if gains_path is not None:
-            src = load_config(gains_path)
-        return pi_params_from_config(src) if controller == "pi" else pfc_params_from_config(src)
-    if gains_path is not None:
-        src = load_config(gains_path)
-        if src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np or len(src.observer.poles) != len(cfg.observer.poles):
-            raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")
-    return params_from_config(src, controller=controller)
+
+# ---------------------------------------------------------------------------------------------
+# What `ngmpc design` and `ngmpc simulate` print and write
+# ---------------------------------------------------------------------------------------------
+
+
+def design_text(cfg: Config, s: dict) -> str:
+    """The readable form of :func:`design_summary`."""
+    fmt = lambda v: ", ".join(f"{x:.6g}" for x in v)  # noqa: E731
+    j, rs = s["jury_stable"], s["robust_stability"]
+    return "\n".join([
+        f"config: {cfg.source}",
+        f"augmented eigenvalues (eq. 9): {s['eigenvalues']}",
+        f"L(0) = [{fmt(s['L0'])}]   (alpha = {cfg.mpc.alpha:g}, N = {cfg.mpc.N})",
+        f"K_mpc = [{fmt(s['K_mpc'])}]   (eq. 24, Np = {cfg.mpc.Np}, R = {cfg.mpc.R:g})",
+        f"K_obs = [{fmt(s['K_obs'])}]   (poles {list(cfg.observer.poles)})",
+        f"k_nl(e_max) = {s['k_nl_at_e_max']:.4f}   (k = {cfg.nonlinear_gain.k:g}, e_max = {cfg.nonlinear_gain.e_max:g} mm)",
+        f"k_nl stability bound = {s['knl_stability_bound']}   (constant k_nl on the error gain; paper: 2.96)",
+        f"closed-loop spectral radius: {s['closed_loop_spectral_radius']:.6f} at k_nl = 1, "
+        f"{s['closed_loop_spectral_radius_at_k_nl_max']:.6f} at k_nl(e_max)",
+        f"Jury test of the nominal loop: {'stable' if j['at_k_nl_1'] else 'UNSTABLE'} at k_nl = 1, "
+        f"{'stable' if j['at_k_nl_max'] else 'UNSTABLE'} at k_nl(e_max)",
+        f"robust stability over {rs['n_plants']} perturbed linear plants ([perturbations] gain, poles, delay): "
+        f"{100 * rs['stable_fraction_at_k_nl_1']:.1f} % stable at k_nl = 1, "
+        f"{100 * rs['stable_fraction_at_k_nl_max']:.1f} % at k_nl(e_max); gain margin {rs['gain_margin']}"])
+
+
+def _fmt_metric(v, unit: str) -> str:
+    return "never" if v is None else f"{v:.3f} {unit}"
+
+
+def simulate_text(out: dict, cfg: Config) -> str:
+    """The table ``ngmpc simulate`` prints."""
+    lines = [f"{controllers.get(out['controller']).label} on {cfg.source}:",
+             f"{'distance':>10} {'rise':>10} {'settling':>10} {'overshoot':>10} {'e_ss':>12} {'max|u|':>8}"]
+    for r in out["results"]:
+        lines.append(f"{r['distance_mm']:>7g} mm {_fmt_metric(r['rise_time_s'], 's'):>10} "
+                     f"{_fmt_metric(r['settling_time_s'], 's'):>10} {r['overshoot_pct']:>8.3f} % "
+                     f"{r['steady_state_error_mm']:>9.2e} mm {r['max_abs_u_pwm']:>8.1f}")
+    return "\n".join(lines)
+
+
+def trajectories_csv(out: dict, Ts: float) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["distance_mm", "k", "time_s", "r_mm", "y_mm", "u_pwm"])
+    for row in out["results"]:
+        for k, (y, u) in enumerate(zip(row["y_mm"], row["u_pwm"])):
+            w.writerow([f"{row['distance_mm']:g}", k, f"{k * Ts:.6g}", f"{row['distance_mm']:g}", repr(y), repr(u)])
+    return buf.getvalue()
+
+
+def write_simulate_outputs(folder, out: dict, cfg: Config) -> None:
+    """``trajectories.csv``, ``metrics.json`` and ``step_response.png`` of ``ngmpc simulate --out``."""
+    from pathlib import Path
+
+    from .io import write_json
+    from .plotting import plot_step_responses
+
+    folder = Path(folder)
+    (folder / "trajectories.csv").write_text(trajectories_csv(out, cfg.plant.Ts))
+    metrics = {"controller": out["controller"], "config": cfg.source,
+               "results": [{k: v for k, v in r.items() if k not in ("y_mm", "u_pwm")} for r in out["results"]]}
+    write_json(folder / "metrics.json", metrics)
+    plot_step_responses(folder / "step_response.png", cfg.plant.Ts, out["results"],
+                        f"{controllers.get(out['controller']).label} step responses ({Path(cfg.source).name})")

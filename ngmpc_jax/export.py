@@ -28,7 +28,8 @@ from .gainfile import SCHEMA, counts_of
 from .model import plant_from_config
 from .qp import default_iterations
 
-__all__ = ["gain_document", "test_vector_schedule", "record_test_vectors", "TEST_VECTOR_SAMPLES"]
+__all__ = ["gain_document", "test_vector_schedule", "record_test_vectors", "TEST_VECTOR_SAMPLES", "write_bundle",
+           "summary_line"]
 
 TEST_VECTOR_SAMPLES = 1600
 
@@ -150,3 +151,29 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
     }
     doc["test_vectors"].update(counts_of(doc))
     return doc
+
+
+def write_bundle(folder, doc: dict, text: str) -> None:
+    """The files of ``ngmpc export``: ``gains.json`` (``text``), the C controller and its generated
+    numbers, and ``ngmpc_gains.m``."""
+    from pathlib import Path
+
+    from .codegen import c_files, matlab_script
+
+    folder = Path(folder)
+    (folder / "gains.json").write_text(text)
+    for name, body in c_files(doc).items():
+        (folder / name).write_text(body)
+    (folder / "ngmpc_gains.m").write_text(matlab_script(doc))
+
+
+def summary_line(doc: dict, out_dir: str, *, signed: bool) -> str:
+    c, tv = doc["certification"], doc["test_vectors"]
+    mc = ("" if c["montecarlo_failure_rate"] is None else
+          f"; Monte Carlo failure rate {100 * c['montecarlo_failure_rate']:.2f} % over {c['montecarlo_scenarios']} scenarios")
+    return (f"exported {'certified' if c['certified'] else 'UNCERTIFIED (--force)'} gains (spectral radius "
+            f"{c['spectral_radius']:.4f}, k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.3f}"
+            f"{mc}; {len(tv['u_pwm'])} test samples: {tv['saturated_samples']} at a limit, "
+            f"{tv['constrained_samples']} constrained, {tv['fault_samples']} sensor faults)"
+            f"{', signed' if signed else ''} to {out_dir}/: gains.json (sha256 {doc['sha256'][:12]}...), "
+            "ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_gains.m")

@@ -31,7 +31,7 @@ import numpy as np
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
 __all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "estimated_initial_response",
-           "nrmse_fit", "Identified", "identify"]
+           "nrmse_fit", "Identified", "identify", "identified_config", "write_outputs", "summary_line"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,3 +182,54 @@ def identify(pp: PhysicsPlant, ex: Excitation = Excitation(), nb: int = 1, nk: i
     y_sim = estimated_initial_response(Ap, Cp, y, y_zero)
     return Identified(Ap, Bp, Cp, a, b, nk, nrmse_fit(y, y_sim), nrmse_fit(y, y_zero), np.linalg.eigvals(Ap), u, y,
                       y_sim)
+
+
+# ---------------------------------------------------------------------------------------------
+# What `ngmpc identify` writes
+# ---------------------------------------------------------------------------------------------
+
+
+def identified_config(cfg, idf: Identified):
+    """``cfg`` with ``[plant]`` replaced by the identified model (``kind = "physics"``): it must make
+    a valid design (ConfigError otherwise)."""
+    from .config import ConfigError, replace
+
+    try:
+        return replace(cfg, {"plant.Ap": idf.Ap.tolist(), "plant.Bp": idf.Bp.tolist(), "plant.Cp": idf.Cp.tolist(),
+                             "plant.kind": "physics"})
+    except ConfigError as exc:
+        raise ConfigError(f"the identified model is not usable: {exc}") from None
+
+
+def write_outputs(folder, cfg, idf: Identified, *, seed: int, samples: int) -> None:
+    """``identified.toml``, ``identification.json``, ``identification.csv``, ``identification.png``."""
+    from pathlib import Path
+
+    import tomli_w
+
+    from .config import config_to_dict
+    from .io import write_json
+    from .plotting import plot_identification
+
+    folder = Path(folder)
+    summary = {**idf.summary(), "config": cfg.source, "seed": seed}
+    raw = config_to_dict(identified_config(cfg, idf))
+    header = (f"# ARX(3) identified by `ngmpc identify {cfg.source}` (seed {seed}, {samples} samples):\n"
+              f"# fit {idf.fit_pct:.2f} % (NRMSE of the simulated model, initial state estimated; from rest "
+              f"{idf.fit_pct_zero_ic:.2f} %), dominant pole {summary['dominant_pole']:.5f}.\n"
+              "# [plant] is the identified model (the controller's design model); plant.kind = 'physics' simulates\n"
+              "# the physics plant of [physics_plant] in closed loop.\n")
+    (folder / "identified.toml").write_text(header + tomli_w.dumps(raw))
+    write_json(folder / "identification.json", summary)
+    rows = ["k,t_s,u_pwm,y_mm,y_sim_mm"] + [f"{k},{k * cfg.plant.Ts:.6g},{u!r},{y!r},{ys!r}" for k, (u, y, ys) in
+                                           enumerate(zip(idf.u.tolist(), idf.y.tolist(), idf.y_sim.tolist()))]
+    (folder / "identification.csv").write_text("\n".join(rows) + "\n")
+    plot_identification(folder / "identification.png", cfg.plant.Ts, idf.u, idf.y, idf.y_sim,
+                        f"ARX(3) identified on the physics plant: fit {idf.fit_pct:.1f} %")
+
+
+def summary_line(idf: Identified, out_dir: str, *, nb: int, nk: int, samples: int) -> str:
+    poles = ", ".join(f"{p:.4f}" if isinstance(p, float) else f"{p[0]:.4f}{p[1]:+.4f}j" for p in idf.summary()["poles"])
+    return (f"identified ARX(3) (nb={nb}, nk={nk}) on {samples} samples: fit {idf.fit_pct:.2f} % "
+            f"(from rest {idf.fit_pct_zero_ic:.2f} %), poles {poles}; wrote {out_dir}/identified.toml, "
+            "identification.json, identification.csv, identification.png")

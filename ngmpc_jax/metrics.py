@@ -50,6 +50,8 @@ __all__ = [
     "metrics_finalize",
     "step_metrics_np",
     "METRIC_NAMES",
+    "FAILURE_REASONS",
+    "failure_reasons",
 ]
 
 METRIC_NAMES = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm",
@@ -210,3 +212,38 @@ def step_metrics_np(y, u, r: float, Ts: float, band: float = 0.02,
         "max_abs_u_pwm": float(np.max(np.abs(u))),
         "peak_to_peak_mm": float(np.ptp(y[-n_ss:])),
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Failure: one definition for the Monte Carlo, the grid search and the reports
+# ---------------------------------------------------------------------------------------------
+
+FAILURE_REASONS = ("unstable", "not_settled", "non_finite", "overshoot", "constraint_violated", "hunting")
+
+
+def failure_reasons(m, *, overshoot_limit_pct: float, u_limit: float, hunting_limit_mm: float, unstable=None, xp=np):
+    """Why each step response failed: a dict of boolean arrays shaped like the metrics.
+
+    ``m`` maps metric names to arrays (:class:`StepMetrics` fields or a dict, NumPy or JAX
+    with ``xp=jnp``). A response fails if it is
+
+    * ``unstable``: given by the caller (a Jury test of the linearised loop), else False;
+    * ``not_settled``: still outside the settling band at the end;
+    * ``non_finite``: a non-finite overshoot, steady-state error or ``max |u|``;
+    * ``overshoot``: above ``overshoot_limit_pct``;
+    * ``constraint_violated``: ``max |u|`` above ``u_limit``, compared exactly in the metrics'
+      own dtype (the controller clips ``u`` itself, so not even float32 rounding passes it);
+    * ``hunting``: peak-to-peak of the rod over the last second above ``hunting_limit_mm``.
+
+    A response can fail for several reasons.
+    """
+    get = (lambda k: getattr(m, k)) if hasattr(m, "_fields") else (lambda k: m[k])
+    u = get("max_abs_u_pwm")
+    finite = xp.isfinite(get("overshoot_pct")) & xp.isfinite(get("steady_state_error_mm")) & xp.isfinite(u)
+    out = {"unstable": xp.zeros(xp.shape(u), bool) if unstable is None else unstable,
+           "not_settled": xp.isnan(get("settling_time_s")),
+           "non_finite": ~finite,
+           "overshoot": get("overshoot_pct") > overshoot_limit_pct,
+           "constraint_violated": u > xp.asarray(u_limit, u.dtype),
+           "hunting": get("peak_to_peak_mm") > hunting_limit_mm}
+    return {k: out[k] for k in FAILURE_REASONS}

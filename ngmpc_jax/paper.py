@@ -13,12 +13,15 @@ import csv
 import math
 from importlib import resources
 
+from . import controllers
 from .config import Config
 from .experiment import simulate
 
 __all__ = ["paper_table2", "reproduce", "claims", "CONTROLLERS", "TABLE2_COLUMNS"]
 
-CONTROLLERS = {"CMPC": "cmpc", "NG-CMPC": "ng-cmpc", "PFC-O": "pfc-o", "PI": "pi"}
+# Table 2's columns, in the paper's order: registry names (their labels name the rows).
+PAPER_CONTROLLERS = ("cmpc", "ng-cmpc", "pfc-o", "pi")
+CONTROLLERS = {controllers.get(c).label: c for c in PAPER_CONTROLLERS}
 TABLE2_COLUMNS = ("distance_mm", "controller", "plant", "t_r_s", "t_s_s", "overshoot_pct", "e_ss_mm",
                   "paper_t_r_s", "paper_t_s_s", "paper_overshoot_pct", "paper_e_ss_mm")
 
@@ -109,9 +112,8 @@ def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from .baselines import baseline_rollout, pfc_params_from_config, pi_params_from_config
     from .closed_loop import rollout
-    from .design import params_from_config, static_from_config
+    from .loop import LoopSpec
     from .model import plant_from_config
 
     paper = paper_table2()
@@ -119,16 +121,11 @@ def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
     B = dist.shape[0]
     pert = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], (B,) + x.shape[1:]), pert)
     plant = plant_from_config(cfg.plant)
-    common = dict(steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, perturbation=pert,
-                  perturbation_static=pstatic)
     rows = []
-    for name, ctrl in CONTROLLERS.items():
-        if ctrl in ("pi", "pfc-o"):
-            p = pi_params_from_config(cfg) if ctrl == "pi" else pfc_params_from_config(cfg)
-            res = baseline_rollout(ctrl, p, dist, plant, u_min=cfg.mpc.u_min, u_max=cfg.mpc.u_max,
-                                   coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup, **common)
-        else:
-            res = rollout(params_from_config(cfg, controller=ctrl), dist, plant, static=static_from_config(cfg), **common)
+    for name, c in CONTROLLERS.items():
+        ctrl = controllers.get(c)
+        res = rollout(LoopSpec.from_config(cfg, ctrl, dtype="float64"), ctrl.params(cfg), dist, plant,
+                      perturbation=pert, perturbation_static=pstatic)
         m = res.metrics
         for i, d in enumerate(cfg.experiment.distances_mm):
             val = lambda x: None if not math.isfinite(float(x[i])) else float(x[i])  # noqa: E731

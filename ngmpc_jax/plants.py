@@ -1,6 +1,6 @@
 """The simulated plant of a closed loop, linear (eq. 1 with perturbations) or physical.
 
-The rollouts (:mod:`ngmpc_jax.closed_loop`, :mod:`ngmpc_jax.baselines`) see a plant through
+The closed loop (:mod:`ngmpc_jax.closed_loop`) sees a plant through
 four functions: :func:`prepare` (once per scenario, outside the scan), :func:`init`,
 :func:`output` (rod position, mm) and :func:`step` (one sample under the controller's
 command). A :class:`~ngmpc_jax.model.Plant` is the identified model with the perturbations

@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .nonlinear_gain import k_nl  # noqa: E402
+
 __all__ = ["plot_step_responses"]
 
 
@@ -183,7 +185,7 @@ def plot_knl(path, k: float, e_max: float, title: str) -> None:
     """``k_nl(e) = cosh(k sat(e, e_max))`` against the error, as the paper's Figure 6."""
     e = np.linspace(-3 * e_max, 3 * e_max, 601)
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(e, np.cosh(k * np.clip(e, -e_max, e_max)))
+    ax.plot(e, k_nl(e, k, e_max, np))
     ax.axvline(-e_max, color="k", lw=0.6, ls="--")
     ax.axvline(e_max, color="k", lw=0.6, ls="--", label=f"+- e_max = {e_max:g} mm")
     ax.set_xlabel("error e [mm]")

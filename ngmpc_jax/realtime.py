@@ -23,6 +23,7 @@ from typing import Mapping
 import numpy as np
 
 from . import dual_qp
+from .nonlinear_gain import scaled_error
 
 
 def _import_qpsolvers():
@@ -188,10 +189,8 @@ class RealtimeController:
         lo = max(self.u_min - self.u_prev, self.du_min)
         hi = min(self.u_max - self.u_prev, self.du_max)
         if y_ok:
-            e = xh[-1] - r_c
-            g = math.cosh(self.k * min(max(e, -self.e_max), self.e_max))
             xs = xh.copy()
-            xs[-1] = g * e
+            xs[-1] = float(scaled_error(xh[-1] - r_c, self.k, self.e_max, np))
             du, cut = self._du_piqp(xs) if self.solver == "piqp" else self._du_dual(xs, lo, hi)
             if cut:
                 status |= QP_CUT

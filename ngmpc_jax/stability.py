@@ -26,25 +26,17 @@ from . import _x64  # noqa: F401  (float64 on)
 import jax.numpy as jnp
 import numpy as np
 
+from . import design_np
+
 __all__ = ["closed_loop_matrix", "spectral_radius", "knl_stability_bound", "tf_numerator", "controller_tf",
            "closed_loop_charpoly", "jury_stable", "perturbed_loop_stable"]
 
 
 def closed_loop_matrix(plant, design, g=1.0):
-    """``Acl(g)`` of shape ``(2n+2, 2n+2)`` (jax.numpy; differentiable)."""
-    Ap, Bp, Cp = plant.Ap, plant.Bp, plant.Cp
-    n = Ap.shape[0]
-    na = n + 1
-    dt = Ap.dtype
-    Kg = design.K_mpc * jnp.concatenate([jnp.ones((n,), dt), jnp.reshape(jnp.asarray(g, dt), (1,))])
-    # Row vectors over z = [xp, xhat, u_prev].
-    du_row = jnp.concatenate([jnp.zeros((n,), dt), -Kg, jnp.zeros((1,), dt)])
-    u_row = du_row + jnp.concatenate([jnp.zeros((n + na,), dt), jnp.ones((1,), dt)])
-    xp_rows = jnp.concatenate([Ap, jnp.zeros((n, na + 1), dt)], axis=1) + Bp @ u_row[None, :]
-    Ko = design.K_obs[:, None]
-    xh_rows = (jnp.concatenate([Ko @ Cp, design.A - Ko @ design.C, jnp.zeros((na, 1), dt)], axis=1)
-               + design.B @ du_row[None, :])
-    return jnp.concatenate([xp_rows, xh_rows, u_row[None, :]], axis=0)
+    """``Acl(g)`` of shape ``(2n+2, 2n+2)`` (jax.numpy; differentiable): the one definition,
+    :func:`ngmpc_jax.design_np.closed_loop_matrix`, on the traced design."""
+    return design_np.closed_loop_matrix(plant.Ap, plant.Bp, plant.Cp, design.A, design.B, design.C, design.K_mpc,
+                                        design.K_obs, g, xp=jnp)
 
 
 def spectral_radius(M):
@@ -53,30 +45,13 @@ def spectral_radius(M):
 
 
 def knl_stability_bound(plant, design, *, tol: float = 1e-3, g_max: float = 1e4) -> float:
-    """Smallest constant ``g >= 1`` at which ``Acl(g)`` has spectral radius >= 1.
-
-    Found by bracketing upward from 1 (doubling) and bisection to ``tol``, in
-    float64 with NumPy eigenvalues. Returns 1.0 if the loop is already unstable
-    at ``g = 1`` and ``inf`` if it stays stable up to ``g_max``.
-    """
-    def rho(g):
-        M = np.asarray(closed_loop_matrix(plant, design, g), dtype=np.float64)
-        return float(np.max(np.abs(np.linalg.eigvals(M))))
-
-    if rho(1.0) >= 1.0:
-        return 1.0
-    lo, hi = 1.0, 2.0
-    while rho(hi) < 1.0:
-        lo, hi = hi, 2.0 * hi
-        if hi > g_max:
-            return float("inf")
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        if rho(mid) < 1.0:
-            lo = mid
-        else:
-            hi = mid
-    return hi
+    """Smallest constant ``g >= 1`` at which ``Acl(g)`` has spectral radius >= 1 (bracketing by
+    doubling, then bisection to ``tol``; NumPy float64): :func:`ngmpc_jax.design_np.knl_stability_bound`
+    on this design's arrays, the same search ``ngmpc verify`` runs. 1.0 if the loop is unstable
+    at ``g = 1``, ``inf`` if it stays stable up to ``g_max``."""
+    a = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    return design_np.knl_stability_bound(a(plant.Ap), a(plant.Bp), a(plant.Cp), a(design.A), a(design.B),
+                                         a(design.C), a(design.K_mpc), a(design.K_obs), tol=tol, g_max=g_max)
 
 
 # ----------------------------------------------------------------------------------------

@@ -32,8 +32,9 @@ def evaluate(cfg, pc) -> dict:
     import jax.numpy as jnp
 
     from ngmpc_jax.closed_loop import rollout
+    from ngmpc_jax.loop import LoopSpec
     from ngmpc_jax.config import ConfigError
-    from ngmpc_jax.design import params_from_config, static_from_config
+    from ngmpc_jax import controllers
     from ngmpc_jax.identification import Excitation, identify
     from ngmpc_jax.model import Plant
     from ngmpc_jax.paper import paper_table2
@@ -46,8 +47,8 @@ def evaluate(cfg, pc) -> dict:
         return {"score": np.inf}
     design = Plant(jnp.asarray(idf.Ap), jnp.asarray(idf.Bp.reshape(-1, 1)), jnp.asarray(idf.Cp.reshape(1, -1)))
     dist = np.asarray([50.0, 100.0, 150.0])
-    res = rollout(params_from_config(cfg, controller="cmpc"), dist, pp, design, static=static_from_config(cfg),
-                  steps=cfg.steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band)
+    res = rollout(LoopSpec.from_config(cfg, "cmpc", dtype="float64"), controllers.get("cmpc").params(cfg), dist,
+                  pp, design)
     paper = paper_table2()
     tr = np.asarray(res.metrics.rise_time_s)
     ts = np.asarray(res.metrics.settling_time_s)

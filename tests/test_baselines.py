@@ -10,10 +10,21 @@ import pytest
 import scipy.signal
 
 import ngmpc_jax as ng
-from ngmpc_jax.baselines import PFCParams, PIParams, baseline_rollout, pfc_design
+from ngmpc_jax import controllers
 from ngmpc_jax.config import ConfigError, load_config
+from ngmpc_jax.controllers.pfc_o import PFCParams, PFCStatic, pfc_design
+from ngmpc_jax.controllers.pi import PIParams, PIStatic
 
 from .conftest import PAPER
+
+
+def baseline_rollout(kind, params, dist, plant, design_plant=None, *, steps, Ts, anti_windup="clamping",
+                     coincidence=(10,), u_min=-255.0, u_max=255.0, trajectories=False, dtype="float64", **kw):
+    """A baseline through the one closed-loop harness, with its static settings spelled out."""
+    static = (PIStatic(anti_windup, u_min, u_max, Ts) if kind == "pi"
+              else PFCStatic(tuple(coincidence), u_min, u_max))
+    loop = ng.LoopSpec(controllers.get(kind), static, steps, Ts, dtype=dtype, trajectories=trajectories)
+    return ng.rollout(loop, params, jnp.asarray(dist, jnp.float64), plant, design_plant, **kw)
 
 
 def _pi_numpy(Ap, Bp, Cp, r, steps, kp, ki, kaw, anti_windup, Ts, u_min=-255.0, u_max=255.0):
@@ -106,7 +117,7 @@ def test_simulate_baselines_cli_and_config_errors(tmp_path):
     from .conftest import ROOT
 
     for ctrl in ("pi", "pfc-o"):
-        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
+        p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
                            capture_output=True, text=True, cwd=ROOT)
         assert p.returncode == 0, p.stderr
         assert '"controller": "%s"' % ctrl in p.stdout
@@ -158,13 +169,12 @@ def test_baselines_on_a_perturbed_plant(paper_cfg, kind):
 def test_montecarlo_with_a_baseline_matches_its_rollout():
     """Monte Carlo of PI over perturbed plants (poles moved too): each scenario's metrics equal a
     baseline rollout of that scenario alone, and the NG-CMPC-only Jury check is not applied."""
-    from ngmpc_jax.baselines import pi_params_from_config
     from ngmpc_jax.scenarios import draw_scenarios, perturbation_arrays, perturbation_static
     from tuning.montecarlo import run_montecarlo
 
     cfg = load_config(PAPER, ["experiment.duration_s=3.0", "montecarlo.envelope_scenarios=2",
                               "montecarlo.dtype='float64'"])
-    p = pi_params_from_config(cfg)
+    p = controllers.get("pi").params(cfg)
     res = run_montecarlo(cfg, p, 6, 5, progress=False, controller="pi")
     assert not res.reasons["unstable"].any()
     scen = draw_scenarios(cfg, 6, 5)
@@ -191,7 +201,7 @@ def test_reproduce_paper(tmp_path):
     from .conftest import ROOT
 
     out = tmp_path / "repro"
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "reproduce-paper", str(PAPER), "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "reproduce-paper", str(PAPER), "--out", str(out),
                         "--set", "tuning.n_plants=2", "--set", "tuning.steps=5", "--set", "tuning.restarts=1"],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
@@ -199,7 +209,7 @@ def test_reproduce_paper(tmp_path):
     assert len(rows) == 24 and [r["plant"] for r in rows].count("nominal") == 12
     assert [r["plant"] for r in rows].count("calibrated") == 12
     for ctrl, name in (("cmpc", "CMPC"), ("ng-cmpc", "NG-CMPC")):
-        q = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
+        q = subprocess.run([sys.executable, "-m", "ngmpc_cli", "simulate", str(PAPER), "--controller", ctrl, "--json"],
                            capture_output=True, text=True, cwd=ROOT)
         for r in json.loads(q.stdout)["results"]:
             row = next(x for x in rows if x["controller"] == name and float(x["distance_mm"]) == r["distance_mm"])
@@ -239,7 +249,8 @@ def test_baselines_tuned_with_the_same_tuner(tmp_path):
     import subprocess
     import sys
 
-    from tuning.baseline_tune import BOUNDS, tune_baseline
+    from ngmpc_jax.controllers.pi import BOUNDS
+    from tuning.baseline_tune import tune_baseline
 
     from .conftest import ROOT
 
@@ -247,17 +258,17 @@ def test_baselines_tuned_with_the_same_tuner(tmp_path):
     cfg = load_config(PAPER, over)
     o = tune_baseline(cfg, "pi", progress=False)
     assert o.loss_tuned <= o.loss_start
-    for k, (lo, hi) in BOUNDS["pi"].items():
+    for k, (lo, hi) in BOUNDS.items():
         assert lo <= o.tuned[k] <= hi
     assert o.tuned_config.pi.kp == o.tuned["kp"] and o.tuned_config.pi.ki == o.tuned["ki"]
     out = tmp_path / "pfc"
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "tune", str(PAPER), "--controller", "pfc-o",
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "tune", str(PAPER), "--controller", "pfc-o",
                         *[a for s in over for a in ("--set", s)], "--out", str(out), "--no-progress"],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     assert (out / "history.csv").read_text().splitlines()[0] == "step,loss,clrt_s"
     tuned = load_config(out / "tuned.toml")
-    q = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(out / "tuned.toml"), "--controller", "pfc-o"],
+    q = subprocess.run([sys.executable, "-m", "ngmpc_cli", "simulate", str(out / "tuned.toml"), "--controller", "pfc-o"],
                        capture_output=True, text=True, cwd=ROOT)
     assert q.returncode == 0 and tuned.pfc_o.clrt_s > 0
 
@@ -271,7 +282,7 @@ def test_unconstrained_mpc_against_numpy_loop(paper_cfg):
 
     out = simulate(paper_cfg, controller="mpc", trajectories=True)["results"]
     plant = ng.plant_from_config(paper_cfg.plant)
-    d = ng.make_design(plant, ng.params_from_config(paper_cfg, controller="mpc"), ng.static_from_config(paper_cfg))
+    d = ng.make_design(plant, ng.controllers.get("mpc").params(paper_cfg), ng.static_from_config(paper_cfg))
     Ap, Bp, Cp = (np.asarray(x) for x in plant)
     for row in out:
         ys, us = ref.closed_loop_numpy(Ap, Bp, Cp, np.asarray(d.K_mpc), np.asarray(d.K_obs), row["distance_mm"],

@@ -100,8 +100,8 @@ def test_c_loop_benchmark_matches_the_jax_rollout():
     out = bench("c_loop", "--batch", 40, "--steps", 300, "--repeats", 1, "--dtype", "float64")
     cfg = ng.load_config(ROOT / "configs" / "paper.toml")
     dist = np.linspace(5.0, cfg.plant.stroke_mm, 40)
-    r = ng.rollout(ng.params_from_config(cfg), dist, ng.plant_from_config(cfg.plant), static=ng.static_from_config(cfg),
-                   steps=300, Ts=cfg.plant.Ts, smooth=False)
+    r = ng.rollout(ng.LoopSpec.from_config(cfg, steps=300, smooth=False, dtype="float64"), ng.params_from_config(cfg),
+                   dist, ng.plant_from_config(cfg.plant))
     ts = np.asarray(r.metrics.settling_time_s)
     assert out["mean_overshoot_pct"] == pytest.approx(float(np.mean(r.metrics.overshoot_pct)), rel=1e-6)
     assert out["mean_settling_s"] == pytest.approx(float(np.mean(np.where(np.isnan(ts), -1.0, ts))), rel=1e-6)

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from ngmpc_jax.cli import main
+from ngmpc_cli.main import main
 
 from .conftest import PAPER
 
@@ -164,7 +164,7 @@ def test_missing_file(capsys, tmp_path):
 
 
 def test_console_script_exit_code_and_no_traceback(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--set", "mpc.R=-1"],
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "simulate", str(PAPER), "--set", "mpc.R=-1"],
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert p.stderr.strip() == "ngmpc simulate: error: mpc.R must be > 0, got -1"

@@ -163,8 +163,8 @@ def test_c_matches_the_realtime_controller_and_the_jax_loop_on_a_fresh_loop(expo
     # and the JAX rollout of a step (no noise) against the C loop
     c2 = CController(d, len(doc["augmented"]["A"]))
     _, uc2 = _closed_loop(c2, Ap, Bp, Cp, np.full(1500, 70.0), np.zeros(1500))
-    res = ng.rollout(ng.params_from_config(cfg), np.array([70.0]), ng.plant_from_config(cfg.plant),
-                     static=ng.static_from_config(cfg), steps=1500, Ts=cfg.plant.Ts, trajectories=True)
+    res = ng.rollout(ng.LoopSpec.from_config(cfg, steps=1500, trajectories=True, dtype="float64"),
+                     ng.params_from_config(cfg), np.array([70.0]), ng.plant_from_config(cfg.plant))
     np.testing.assert_allclose(uc2, np.asarray(res.us[0]), rtol=0, atol=1e-9)
 
 
@@ -172,7 +172,7 @@ def test_round_trip_and_verify(exported):
     _, doc, d = exported
     back = load(d / "gains.json")
     assert back == doc
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(d / "gains.json")],
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "verify", str(d / "gains.json")],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0 and "OK" in p.stdout and "recomputed" in p.stdout, p.stderr
 
@@ -180,7 +180,7 @@ def test_round_trip_and_verify(exported):
 def _verify_text(tmp_path, text, *extra):
     f = tmp_path / "g.json"
     f.write_bytes(text if isinstance(text, bytes) else text.encode())
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(f), *extra], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "verify", str(f), *extra], capture_output=True,
                        text=True, cwd=ROOT)
     return p.returncode, p.stdout, p.stderr
 
@@ -344,7 +344,7 @@ def test_verify_refuses_hostile_text_in_one_line(tmp_path, name, text, message):
 
 def test_verify_refuses_a_folder_and_a_missing_file(tmp_path):
     for path, message in ((tmp_path, "not a regular file"), (tmp_path / "none.json", "no such file")):
-        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(path)], capture_output=True,
+        p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "verify", str(path)], capture_output=True,
                            text=True, cwd=ROOT)
         assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
@@ -482,7 +482,7 @@ def test_matlab_script_holds_the_same_numbers(exported):
 
 def test_export_refuses_uncertified_unless_forced(tmp_path):
     out = tmp_path / "out"
-    args = [sys.executable, "-m", "ngmpc_jax.cli", "export", str(PAPER), "--set", "nonlinear_gain.k=20", "--out", str(out)]
+    args = [sys.executable, "-m", "ngmpc_cli", "export", str(PAPER), "--set", "nonlinear_gain.k=20", "--out", str(out)]
     p = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 2 and not out.exists()
     assert len(p.stderr.strip().splitlines()) == 1 and "not certified" in p.stderr and "--force" in p.stderr
@@ -490,7 +490,7 @@ def test_export_refuses_uncertified_unless_forced(tmp_path):
     assert p.returncode == 0, p.stderr
     doc = json.loads((out / "gains.json").read_text())
     assert doc["certification"]["certified"] is False
-    v = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(out / "gains.json")],
+    v = subprocess.run([sys.executable, "-m", "ngmpc_cli", "verify", str(out / "gains.json")],
                        capture_output=True, text=True, cwd=ROOT)
     assert v.returncode == 2 and "certified is false" in v.stderr
 
@@ -499,7 +499,7 @@ def test_export_signs_and_records_the_montecarlo_failure_rate(tmp_path):
     out = tmp_path / "out"
     key = tmp_path / "key"
     key.write_bytes(b"k" * 32)
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "export", str(PAPER), "--montecarlo", "20",
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "export", str(PAPER), "--montecarlo", "20",
                         "--set", "experiment.duration_s=3", "--sign", str(key), "--out", str(out)],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
@@ -508,7 +508,7 @@ def test_export_signs_and_records_the_montecarlo_failure_rate(tmp_path):
     c = doc["certification"]
     assert c["montecarlo_scenarios"] == 20 and 0 <= c["montecarlo_failure_rate"] <= 1
     assert doc["signature"]["algorithm"] == "hmac-sha256"
-    v = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "verify", str(out / "gains.json"), "--key", str(key)],
+    v = subprocess.run([sys.executable, "-m", "ngmpc_cli", "verify", str(out / "gains.json"), "--key", str(key)],
                        capture_output=True, text=True, cwd=ROOT)
     assert v.returncode == 0 and "signature checked" in v.stdout, v.stderr
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ngmpc_jax import cli
-from ngmpc_jax.cli import main
+from ngmpc_cli import main as cli
+from ngmpc_cli.main import main
 from ngmpc_jax.config import load_config
 from ngmpc_jax.io import MARKER, OutputDir, OutputError
 
@@ -430,7 +430,7 @@ def test_set_value_must_be_one_line(capsys, no_work, item):
 
 
 def test_overflowing_plant_one_line_no_warnings():
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "design", str(PAPER), "--set", "plant.Cp=[1e308, 0, 0]"],
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "design", str(PAPER), "--set", "plant.Cp=[1e308, 0, 0]"],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "Warning" not in p.stderr, p.stderr
     assert p.stderr.strip() == ("ngmpc design: error: plant.Cp[0] must be in [-1e6, 1e6] (larger entries overflow "
@@ -469,7 +469,7 @@ def test_unstable_plant_warns_once(capsys):
 # SIGINT back to its default first: a process started with SIGINT ignored (pytest run as a shell's
 # background job) keeps it ignored, as it should, and would not be interrupted.
 _DFL = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-        "os.execv(sys.executable, [sys.executable, '-m', 'ngmpc_jax.cli', *sys.argv[1:]])")
+        "os.execv(sys.executable, [sys.executable, '-m', 'ngmpc_cli', *sys.argv[1:]])")
 
 
 def _spawn(argv):

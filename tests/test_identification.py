@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ngmpc_jax import physics as ph
-from ngmpc_jax.cli import main
+from ngmpc_cli.main import main
 from ngmpc_jax.config import ConfigError, load_config
 from ngmpc_jax.identification import arx_companion, fit_arx, nrmse_fit, simulate_arx
 
@@ -101,8 +101,10 @@ def test_identify_command_writes_a_usable_model(capsys, tmp_path):
 def test_physics_closed_loop_matches_realtime_controller_loop(paper_design):
     """The JAX rollout with the physics plant against the NumPy + piqp controller stepping the
     same plant sample by sample."""
+    from ngmpc_jax import controllers
     from ngmpc_jax.closed_loop import rollout
-    from ngmpc_jax.design import make_design, params_from_config, static_from_config
+    from ngmpc_jax.design import make_design, static_from_config
+    from ngmpc_jax.loop import LoopSpec
     from ngmpc_jax.model import plant_from_config
     from ngmpc_jax.realtime import RealtimeController
     from ngmpc_jax.scenarios import simulated_plant
@@ -110,10 +112,10 @@ def test_physics_closed_loop_matches_realtime_controller_loop(paper_design):
     cfg = load_config(PHYSICS)
     pp = simulated_plant(cfg)
     design_plant = plant_from_config(cfg.plant)
-    params, static = params_from_config(cfg, controller="cmpc"), static_from_config(cfg)
+    params, static = controllers.get("cmpc").params(cfg), static_from_config(cfg)
     steps = 150
-    res = rollout(params, jnp.asarray([60.0]), pp, design_plant, static=static, steps=steps, Ts=0.01,
-                  trajectories=True)
+    res = rollout(LoopSpec("cmpc", static, steps, 0.01, trajectories=True), params, jnp.asarray([60.0]), pp,
+                  design_plant)
     ctl = RealtimeController.from_design(make_design(design_plant, params, static), params, static)
     step = jax.jit(ph.physics_step)
     s = ph.physics_init(pp)

@@ -148,7 +148,7 @@ def test_jury_on_closed_loop_matches_spectral_radius(paper_design):
 def _mc(tmp_path, devices, name, extra=()):
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     out = tmp_path / name
-    p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "montecarlo", str(PAPER), "--n", "150", "--seed", "5",
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "montecarlo", str(PAPER), "--n", "150", "--seed", "5",
                         "--out", str(out), "--no-progress", "--set", "experiment.duration_s=3",
                         "--set", "montecarlo.chunk_size=64", "--set", "montecarlo.envelope_scenarios=20", *extra],
                        capture_output=True, text=True, env=env, cwd=ROOT)
@@ -196,7 +196,7 @@ def test_unstable_scenarios_are_counted(tmp_path):
     ("montecarlo.chunk_size=0", "montecarlo.chunk_size"),
 ])
 def test_bad_perturbations_input(capsys, tmp_path, override, field):
-    from ngmpc_jax.cli import main
+    from ngmpc_cli.main import main
     rc = main(["montecarlo", str(PAPER), "--n", "5", "--out", str(tmp_path / "x"), "--set", override])
     _, err = capsys.readouterr()
     assert rc == 2 and field in err and len(err.strip().splitlines()) == 1, err

@@ -430,7 +430,7 @@ def test_rollout_gradient_with_qp_matches_finite_differences(paper_cfg, paper_de
     base = ng.params_from_config(paper_cfg)
 
     def loss(k, R):
-        res = ng.rollout(base._replace(k=k, R=R), jnp.asarray([80.0]), plant, static=static, steps=120, Ts=0.01)
+        res = ng.rollout(ng.LoopSpec("ng-cmpc", static, 120, 0.01), base._replace(k=k, R=R), jnp.asarray([80.0]), plant)
         return jnp.mean(res.smooth.itae + res.smooth.soft_settling_s)
 
     g = jax.grad(loss, argnums=(0, 1))(12.0, 0.1)
@@ -447,8 +447,8 @@ def test_safeguard_keeps_u_in_limits_when_the_search_is_cut_short(paper_cfg, pap
     plant = paper_design[0]
     # one iteration: the search stops before the optimum on most constrained samples
     static = ng.Static(Np=20, N=3, n_constrained=4, qp_iterations=1)
-    res = ng.rollout(ng.params_from_config(paper_cfg), jnp.asarray([50.0, 150.0, 200.0]), plant, static=static,
-                     steps=800, Ts=0.01, trajectories=True)
+    res = ng.rollout(ng.LoopSpec("ng-cmpc", static, 800, 0.01, trajectories=True), ng.params_from_config(paper_cfg),
+                     jnp.asarray([50.0, 150.0, 200.0]), plant)
     assert float(jnp.max(jnp.abs(res.us))) <= 255.0
     # and the clip is the final word even if the solver's du were wrong
     d = paper_design[3]

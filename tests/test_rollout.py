@@ -15,15 +15,26 @@ from . import reference as ref
 TS = 0.01
 
 
+_LOOP_KEYS = ("band", "dtype", "trajectories", "smooth", "remat")
+
+
+def _loop(static, steps, **kw):
+    return ng.LoopSpec("ng-cmpc", static, steps, TS, **{k: v for k, v in kw.items() if k in _LOOP_KEYS})
+
+
+def _extra(kw):
+    return {k: v for k, v in kw.items() if k not in _LOOP_KEYS}
+
+
 def _run(paper_design, params, dist, steps=2000, **kw):
     plant, _, static, _ = paper_design
-    return ng.rollout(params, jnp.asarray(dist, jnp.float64), plant, static=static, steps=steps, Ts=TS, **kw)
+    return ng.rollout(_loop(static, steps, **kw), params, jnp.asarray(dist, jnp.float64), plant, **_extra(kw))
 
 
 @pytest.mark.parametrize("controller", ["ng-cmpc", "cmpc"])
 def test_jax_loop_matches_plain_numpy_loop(paper_cfg, paper_design, controller):
     plant, _, _, d = paper_design
-    params = ng.params_from_config(paper_cfg, controller=controller)
+    params = ng.controllers.get(controller).params(paper_cfg)
     res = _run(paper_design, params, [50.0, 100.0, 150.0], trajectories=True)
     for i, r in enumerate([50.0, 100.0, 150.0]):
         ys, us = ref.closed_loop_numpy(np.asarray(plant.Ap), np.asarray(plant.Bp), np.asarray(plant.Cp),
@@ -122,7 +133,7 @@ def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
 
     def loss(k, e_max, R):
         p = base._replace(k=k, e_max=e_max, R=R)
-        res = ng.rollout(p, jnp.asarray([60.0, 110.0]), plant, static=static, steps=150, Ts=TS)
+        res = ng.rollout(ng.LoopSpec("ng-cmpc", static, 150, TS), p, jnp.asarray([60.0, 110.0]), plant)
         s = res.smooth
         return jnp.mean(s.itae + 0.1 * s.soft_overshoot_pct + s.soft_settling_s + s.chatter)
 
@@ -143,7 +154,7 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
     outs = []
     for n in (1, 2):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "simulate", str(PAPER), "--json",
+        p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "simulate", str(PAPER), "--json",
                             "--set", "experiment.duration_s=3", "--set", "mpc.n_constrained=3"],
                            capture_output=True, text=True, env=env, cwd=ROOT)
         assert p.returncode == 0, p.stderr

@@ -112,8 +112,8 @@ def test_the_command_never_passes_a_limit_by_rounding():
     r[150:] = 0.0
     _, u, _ = record_test_vectors(cfg, params, r, np.zeros(T), np.zeros(T, bool))
     assert np.max(u) <= cfg.mpc.u_max and np.min(u) >= cfg.mpc.u_min
-    res = ng.rollout(params, np.array([150.0]), ng.plant_from_config(cfg.plant), static=ng.static_from_config(cfg),
-                     steps=400, Ts=0.01, trajectories=True, dtype="float32")
+    res = ng.rollout(ng.LoopSpec.from_config(cfg, steps=400, trajectories=True, dtype="float32"), params,
+                     np.array([150.0]), ng.plant_from_config(cfg.plant))
     us = np.asarray(res.us)
     assert np.max(np.abs(us)) <= np.float32(cfg.mpc.u_max)
 
@@ -122,7 +122,7 @@ def test_the_command_never_passes_a_limit_by_rounding():
 def test_montecarlo_on_the_physics_plant_never_reports_rounding_as_a_violation(tmp_path, dtype, capsys):
     """float32: max |u| was 255.00001525878906 (one rounding step) and failed as constraint_violated;
     float64: the histogram of a constant max |u| crashed ("Too many bins for data range")."""
-    from ngmpc_jax.cli import main
+    from ngmpc_cli.main import main
 
     out = tmp_path / "mc"
     rc = main(["montecarlo", str(PAPER.parent / "physics.toml"), "--n", "24", "--seed", "3", "--out", str(out),

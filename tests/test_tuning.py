@@ -59,7 +59,7 @@ def test_noise_gain_is_the_u_response_of_the_loop(paper_cfg):
     from .reference import augment
 
     plant = ng.plant_from_config(paper_cfg.plant)
-    p = ng.params_from_config(paper_cfg, controller="cmpc")
+    p = ng.controllers.get("cmpc").params(paper_cfg)
     d = ng.make_design(plant, p, ng.static_from_config(paper_cfg))
     Ap, Bp, Cp = (np.asarray(x) for x in plant)
     A, B, C = augment(Ap, Bp, Cp)
@@ -146,7 +146,7 @@ def _planted(cfg, truth: ng.Params, space: TuningSpace, steps: int):
     dist = jnp.asarray(cfg.experiment.distances_mm)
 
     def traj(p):
-        return ng.rollout(p, dist, plant, static=static, steps=steps, Ts=cfg.plant.Ts, trajectories=True).ys
+        return ng.rollout(ng.LoopSpec("ng-cmpc", static, steps, cfg.plant.Ts, trajectories=True), p, dist, plant).ys
 
     target = traj(truth)
     base = ng.params_from_config(cfg)
@@ -290,7 +290,7 @@ def test_with_params_round_trips(paper_cfg):
 ])
 def test_bad_tuning_config_one_line_exit_2(tmp_path, override, message):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "tune", str(PAPER), "--set", override,
+    proc = subprocess.run([sys.executable, "-m", "ngmpc_cli", "tune", str(PAPER), "--set", override,
                            "--out", str(out), "--no-progress"], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -303,7 +303,7 @@ def test_cli_tune_and_grid_write_their_files(tmp_path):
             "tuning.restarts=2", "montecarlo.envelope_scenarios=4"]
     args = [a for s in sets for a in ("--set", s)]
     out = tmp_path / "tune"
-    proc = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "tune", str(PAPER), *args, "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "ngmpc_cli", "tune", str(PAPER), *args, "--out", str(out),
                            "--no-progress"], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     assert "robust objective" in proc.stdout and len(proc.stdout.strip().splitlines()) == 1
@@ -319,11 +319,11 @@ def test_cli_tune_and_grid_write_their_files(tmp_path):
     assert "Held-out Monte Carlo" in report and "certified" in report
     # every command accepts tuned.toml
     for cmd in (["design"], ["simulate"]):
-        p = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", *cmd, str(out / "tuned.toml")],
+        p = subprocess.run([sys.executable, "-m", "ngmpc_cli", *cmd, str(out / "tuned.toml")],
                            capture_output=True, text=True, cwd=ROOT)
         assert p.returncode == 0, p.stderr
     gout = tmp_path / "grid"
-    proc = subprocess.run([sys.executable, "-m", "ngmpc_jax.cli", "grid", str(PAPER), "--set", "experiment.duration_s=1.0",
+    proc = subprocess.run([sys.executable, "-m", "ngmpc_cli", "grid", str(PAPER), "--set", "experiment.duration_s=1.0",
                            "--set", "tuning.n_plants=2", "--set", "tuning.grid={k = [4.0, 12.0], e_max = [0.05, 0.1, 0.2]}",
                            "--out", str(gout), "--no-progress"], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr

@@ -67,8 +67,8 @@ def test_objective_gradient_through_the_rollout(paper_cfg, paper_design):
     theta = to_theta(base, space)
 
     def objective(t):
-        res = ng.rollout(to_params(t, base, space), jnp.asarray([50.0, 100.0, 150.0]), plant, static=static,
-                         steps=120, Ts=0.01)
+        res = ng.rollout(ng.LoopSpec("ng-cmpc", static, 120, 0.01), to_params(t, base, space),
+                         jnp.asarray([50.0, 100.0, 150.0]), plant)
         return aggregate(scenario_loss(res.smooth, LossWeights()), "cvar", beta=0.5)
 
     check_grads(objective, (theta,), order=1, modes=("fwd", "rev"), eps=1e-5, atol=1e-4, rtol=1e-4)

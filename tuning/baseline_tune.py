@@ -3,8 +3,8 @@
 The scenario batch (:mod:`tuning.batch`), the per-scenario loss and its aggregation
 (:mod:`tuning.objective`) and the optimiser (:mod:`tuning.tuner`: clipped Adam, vmapped
 restarts, plateau stop) are those of ``ngmpc tune``; only the controller differs. PI tunes
-``kp`` and ``ki`` (log-scaled into :data:`BOUNDS`), PFC-O its closed-loop response time
-``clrt_s``. There is no linear certification for them (the spectral-radius and ``k_nl``
+``kp`` and ``ki``, PFC-O its closed-loop response time ``clrt_s`` (log-scaled into the bounds
+each controller's module declares: :meth:`~ngmpc_jax.controllers.base.Controller.tunable`). There is no linear certification for them (the spectral-radius and ``k_nl``
 margins are NG-CMPC's), so the objective has no stability penalty and every iterate counts;
 an unstable candidate shows up as a large objective (it never settles).
 """
@@ -18,8 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ngmpc_jax.baselines import PFCParams, PIParams, baseline_rollout, pfc_params_from_config, pi_params_from_config
-from ngmpc_jax.config import Config, config_to_dict, parse_config
+from ngmpc_jax import controllers
+from ngmpc_jax.closed_loop import rollout
+from ngmpc_jax.config import Config
+from ngmpc_jax.loop import LoopSpec
 
 from .batch import make_batch
 from .objective import aggregate, scenario_loss
@@ -27,9 +29,7 @@ from .params import log_squash, log_unsquash
 from .tune import optimiser_settings
 from .tuner import optimise, restart_starts
 
-__all__ = ["BOUNDS", "BaselineOutcome", "tune_baseline"]
-
-BOUNDS = {"pi": {"kp": (0.1, 50.0), "ki": (0.01, 50.0)}, "pfc-o": {"clrt_s": (0.05, 5.0)}}
+__all__ = ["BaselineOutcome", "tune_baseline", "write_outputs", "summary_line"]
 
 
 def _to_phys(theta: dict, bounds: dict) -> dict:
@@ -60,12 +60,15 @@ class BaselineOutcome:
 
 
 def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineOutcome:
+    """Tune the registry's controller ``kind`` (its :meth:`tunable` parameters, log-scaled)."""
     t0 = time.perf_counter()
-    bounds = BOUNDS[kind]
+    ctrl = controllers.get(kind)
+    bounds = {k: b for k, (_, b) in ctrl.tunable(cfg).items()}
     t = cfg.tuning
     batch = make_batch(cfg, t.n_plants, t.seed)
     data = batch.data()
-    base = pi_params_from_config(cfg) if kind == "pi" else pfc_params_from_config(cfg)
+    base = ctrl.params(cfg)
+    loop = LoopSpec.from_config(cfg, ctrl, dtype=t.dtype)
     start = {k: float(getattr(base, k)) for k in bounds}
 
     def params(theta):
@@ -73,10 +76,8 @@ def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineO
         return base._replace(**v)
 
     def loss(theta, d):
-        res = baseline_rollout(kind, params(theta), d["distances_mm"], d["plant"], d["design_plant"], steps=cfg.steps,
-                               Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min,
-                               u_max=cfg.mpc.u_max, coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
-                               dtype=t.dtype, perturbation=d["perturbation"], perturbation_static=batch.pstatic)
+        res = rollout(loop, params(theta), d["distances_mm"], d["plant"], d["design_plant"],
+                      perturbation=d["perturbation"], perturbation_static=batch.pstatic)
         per = scenario_loss(res.smooth, t.weights).astype(jnp.float64)
         value = aggregate(per, t.aggregation, beta=t.cvar_beta, tau=t.smooth_max_tau)
         return value, value
@@ -92,8 +93,44 @@ def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineO
     for h in res.history:
         vals = _to_phys({k: jnp.asarray(h["theta"][k][res.restart]) for k in names}, bounds)
         hist.append([h["step"], float(h["loss"][res.restart])] + [float(vals[k]) for k in names])
-    raw = config_to_dict(cfg)
-    sec = "pi" if kind == "pi" else "pfc_o"
-    raw[sec].update(tuned)
-    return BaselineOutcome(kind, start, tuned, l0, res.loss, hist, names, parse_config(raw, source=cfg.source),
+    return BaselineOutcome(kind, start, tuned, l0, res.loss, hist, names, ctrl.with_params(cfg, base._replace(**tuned)),
                            time.perf_counter() - t0, res.steps_run)
+
+
+def write_outputs(folder, o: BaselineOutcome, cfg: Config, version: str) -> None:
+    """``tuned.toml``, ``history.csv``, ``loss.png`` and ``report.md`` of ``ngmpc tune --controller KIND``."""
+    import csv
+    import io
+    from pathlib import Path
+
+    import tomli_w
+
+    from ngmpc_jax.config import config_to_dict
+    from ngmpc_jax.plotting import plot_loss
+
+    folder = Path(folder)
+    label = controllers.get(o.kind).label
+    head = (f"# {label} tuned by ngmpc-jax {version} from {cfg.source}: objective "
+            f"{o.loss_start:.6g} -> {o.loss_tuned:.6g} (same batch, objective and optimiser as NG-CMPC).\n\n")
+    (folder / "tuned.toml").write_text(head + tomli_w.dumps(config_to_dict(o.tuned_config)))
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["step", "loss", *o.names])
+    w.writerows([[h[0], *map(repr, h[1:])] for h in o.history])
+    (folder / "history.csv").write_text(buf.getvalue())
+    plot_loss(folder / "loss.png", np.array([[h[1]] for h in o.history]), 0,
+              f"{label} tuning objective ({Path(cfg.source).name})")
+    L = [f"# {label} tuning: {cfg.source}", "",
+         "Same scenario batch, per-scenario loss, aggregation and optimiser as `ngmpc tune` for NG-CMPC; no "
+         "linear certification exists for this controller, so there is no stability penalty.", "",
+         "| parameter | start | tuned |", "|---|---|---|"]
+    L += [f"| {k} | {o.start[k]:.5g} | {o.tuned[k]:.5g} |" for k in o.names]
+    L += ["", f"Objective: {o.loss_start:.6g} -> {o.loss_tuned:.6g} in {o.steps_run} steps ({o.wall_s:.1f} s).", ""]
+    (folder / "report.md").write_text("\n".join(L))
+
+
+def summary_line(o: BaselineOutcome, out_dir: str) -> str:
+    label = controllers.get(o.kind).label
+    return (f"Tuned {label} ({', '.join(f'{k} {o.start[k]:.4g} -> {o.tuned[k]:.4g}' for k in o.names)}) "
+            f"in {o.steps_run} steps ({o.wall_s:.0f} s): objective {o.loss_start:.4g} -> {o.loss_tuned:.4g}, same batch "
+            f"and objective as NG-CMPC. Wrote {out_dir}/")

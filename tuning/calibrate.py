@@ -16,7 +16,7 @@ import numpy as np
 
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.config import Config
-from ngmpc_jax.design import params_from_config, static_from_config
+from ngmpc_jax.loop import LoopSpec
 from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.paper import paper_table2
 from ngmpc_jax.perturbations import Perturbation, PerturbationStatic
@@ -57,9 +57,9 @@ def perturbation_of(values: dict, B: int) -> tuple[Perturbation, PerturbationSta
 def _score(cfg: Config, X: np.ndarray, dist: np.ndarray, tr_ref, ts_ref, steps: int):
     n, nd = X.shape[0], dist.size
     pert, ps = perturbation_of({name: np.repeat(X[:, i], nd) for i, name in enumerate(FAMILIES)}, n * nd)
-    res = rollout(params_from_config(cfg, controller="cmpc"), np.tile(dist, n), plant_from_config(cfg.plant),
-                  static=static_from_config(cfg), steps=steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band,
-                  dtype="float32", perturbation=pert, perturbation_static=ps, smooth=False)
+    loop = LoopSpec.from_config(cfg, "cmpc", steps=steps, dtype="float32", smooth=False)
+    res = rollout(loop, loop.controller.params(cfg), np.tile(dist, n), plant_from_config(cfg.plant),
+                  perturbation=pert, perturbation_static=ps)
     tr = np.asarray(res.metrics.rise_time_s, np.float64).reshape(n, nd)
     ts = np.asarray(res.metrics.settling_time_s, np.float64).reshape(n, nd)
     err = np.maximum(np.abs(tr / tr_ref - 1).max(1), np.abs(ts / ts_ref - 1).max(1))

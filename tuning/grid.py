@@ -7,8 +7,9 @@ plant and ``tuning.n_plants`` perturbed ones at every distance) and scored with
   the best grid point and the tuned gains are compared on one number;
 * the exact metrics over the batch: settling time (a scenario that never settles counts
   as the whole experiment), overshoot, and the robust failure rate, the fraction of
-  perturbed plants that fail at some distance (not settled, overshoot above
-  ``montecarlo.overshoot_limit_pct``, non-finite, or ``|u|`` above the limit).
+  perturbed plants that fail at some distance, by the Monte Carlo's definition
+  (:func:`ngmpc_jax.metrics.failure_reasons`: not settled, non-finite, overshoot above
+  ``montecarlo.overshoot_limit_pct``, ``|u|`` above the limit, hunting).
 
 Points are evaluated in chunks of ``tuning.grid.chunk_size`` (``vmap`` over points, the
 scenarios inside), one compiled program for all chunks. The Pareto front is the set of
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import itertools
 import time
@@ -30,10 +32,12 @@ import numpy as np
 
 from ngmpc_jax.config import Config, ConfigError
 from ngmpc_jax.design import Params
+from ngmpc_jax.metrics import failure_reasons
 
 from .problem import TuningProblem, make_problem
 
-__all__ = ["GridResult", "grid_points", "grid_search", "pareto_front", "grid_csv", "pareto_csv", "summary_line"]
+__all__ = ["GridResult", "grid_points", "grid_search", "pareto_front", "grid_csv", "pareto_csv", "summary_line",
+           "write_outputs"]
 
 CRITERIA = ("settling_p95_s", "overshoot_p95_pct", "failure_rate")
 SCORES = ("objective", "performance", "noise", "penalty", "spectral_radius", "certified", "settling_nominal_s",
@@ -100,18 +104,19 @@ def _params(prob: TuningProblem, pts: dict) -> Params:
 
 def _evaluator(prob: TuningProblem):
     cfg = prob.cfg
-    u_lim = max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max))  # exact: the controller clips u itself
     T = prob.steps * cfg.plant.Ts
     nd = prob.batch.n_distances
-    os_lim = cfg.montecarlo.overshoot_limit_pct
+    limits = dict(overshoot_limit_pct=cfg.montecarlo.overshoot_limit_pct,
+                  u_limit=max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)),
+                  hunting_limit_mm=cfg.montecarlo.hunting_limit_mm)
 
     def one(p, data):
         loss, terms, res = prob.evaluate(p, data)
         m = res.metrics
         ts = jnp.where(jnp.isnan(m.settling_time_s), T, m.settling_time_s)
         os = m.overshoot_pct
-        finite = jnp.isfinite(m.overshoot_pct) & jnp.isfinite(m.max_abs_u_pwm)
-        fail = jnp.isnan(m.settling_time_s) | (os > os_lim) | ~finite | (m.max_abs_u_pwm > u_lim)
+        # the Monte Carlo's definition (ngmpc_jax.metrics.failure_reasons), without its Jury test
+        fail = functools.reduce(jnp.logical_or, failure_reasons(m, **limits, xp=jnp).values())
         fail_plant = jnp.any(fail.reshape(-1, nd)[1:], axis=1)   # perturbed plants only (row 0 is nominal)
         return {
             "objective": loss, "performance": terms.performance, "noise": terms.noise, "penalty": terms.penalty,
@@ -201,3 +206,16 @@ def summary_line(res: GridResult, out_dir: str) -> str:
             f"{c['settling_p95_s'][i]:.3f} s, overshoot p95 {c['overshoot_p95_pct'][i]:.2f} %, failure rate "
             f"{100 * c['failure_rate'][i]:.1f} %); {int(res.front.sum())} points on the Pareto front of "
             f"{', '.join(res.criteria)}. Wrote {out_dir}/")
+
+
+def write_outputs(folder, res: GridResult, cfg: Config) -> None:
+    """``grid.csv``, ``pareto.csv`` and ``pareto.png`` of ``ngmpc grid``."""
+    from pathlib import Path
+
+    from ngmpc_jax.plotting import plot_pareto
+
+    folder = Path(folder)
+    (folder / "grid.csv").write_text(grid_csv(res))
+    (folder / "pareto.csv").write_text(pareto_csv(res))
+    plot_pareto(folder / "pareto.png", res.columns, res.front, res.criteria,
+                f"{res.n_points} points x {res.n_scenarios} scenarios ({Path(cfg.source).name})")

@@ -23,20 +23,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ngmpc_jax.baselines import BASELINES, baseline_rollout
-from ngmpc_jax.config import Config
-from ngmpc_jax.design import make_design, static_from_config
+from ngmpc_jax import controllers
 from ngmpc_jax.closed_loop import rollout
-from ngmpc_jax.metrics import METRIC_NAMES
+from ngmpc_jax.config import Config
+from ngmpc_jax.loop import LoopSpec
+from ngmpc_jax.metrics import FAILURE_REASONS, METRIC_NAMES, failure_reasons
 from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
 from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
                                  perturbation_static, simulated_plant)
 
-__all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS"]
+__all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS", "scenarios_csv", "write_outputs",
+           "summary_line"]
 
-FAILURE_REASONS = ("unstable", "not_settled", "non_finite", "overshoot", "constraint_violated", "hunting")
 
 
 @dataclasses.dataclass
@@ -51,31 +51,21 @@ class MonteCarloResult:
     steps: int
 
 
-def _run_chunk(cfg, params, scen, offset, dist, pstatic, trajectories=False, controller="ng-cmpc"):
+def _run_chunk(cfg, loop, params, scen, offset, dist, pstatic):
     n_dist = dist.size
     pert = jax.tree.map(lambda x: jnp.repeat(x, n_dist, axis=0), perturbation_arrays(scen, offset))
-    if controller in BASELINES:
-        return baseline_rollout(controller, params, jnp.asarray(np.tile(dist, scen.n)), simulated_plant(cfg, scen, n_dist),
-                                plant_from_config(cfg.plant), steps=cfg.steps, Ts=cfg.plant.Ts,
-                                band=cfg.experiment.settling_band, u_min=cfg.mpc.u_min, u_max=cfg.mpc.u_max,
-                                coincidence=cfg.pfc_o.coincidence, anti_windup=cfg.pi.anti_windup,
-                                dtype=cfg.montecarlo.dtype, trajectories=trajectories, perturbation=pert,
-                                perturbation_static=pstatic)
-    return rollout(params, jnp.asarray(np.tile(dist, scen.n)), simulated_plant(cfg, scen, n_dist),
-                   plant_from_config(cfg.plant), static=static_from_config(cfg), steps=cfg.steps,
-                   Ts=cfg.plant.Ts, band=cfg.experiment.settling_band, dtype=cfg.montecarlo.dtype,
-                   trajectories=trajectories, perturbation=pert, perturbation_static=pstatic, smooth=False)
+    return rollout(loop, params, jnp.asarray(np.tile(dist, scen.n)), simulated_plant(cfg, scen, n_dist),
+                   plant_from_config(cfg.plant), perturbation=pert, perturbation_static=pstatic)
 
 
 def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = True,
                    controller: str = "ng-cmpc") -> MonteCarloResult:
     """Run ``n`` perturbed scenarios at every configured distance.
 
-    ``controller`` ``"pi"`` or ``"pfc-o"`` runs a baseline of :mod:`ngmpc_jax.baselines` (``params``
-    its PIParams or PFCParams); the linear ``unstable`` check (a Jury test of the NG-CMPC
-    loop) does not apply to them, nor to the physics plant (``plant.kind = "physics"``), and
-    is reported false there: an unstable loop shows up as ``not_settled``, ``hunting`` or
-    ``non_finite``.
+    ``controller`` is a name of the registry (:mod:`ngmpc_jax.controllers`) and ``params`` its
+    parameters. The linear ``unstable`` check (a Jury test of the DMPC loop) applies to the
+    certifiable controllers on the linear plant only; elsewhere it is reported false and an
+    unstable loop shows up as ``not_settled``, ``hunting`` or ``non_finite``.
     """
     from tqdm.auto import tqdm
 
@@ -85,37 +75,31 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
     dist = np.asarray(cfg.experiment.distances_mm, np.float64)
     n_dist = dist.size
     metrics = {name: np.empty((n, n_dist)) for name in METRIC_NAMES}
+    ctrl = controllers.get(controller)
+    loop = LoopSpec.from_config(cfg, ctrl, dtype=cfg.montecarlo.dtype, smooth=False)
     chunk = cfg.montecarlo.chunk_size
     with tqdm(total=n, desc="montecarlo", unit="scenario", disable=not progress, leave=False) as bar:
         for start in range(0, n, chunk):
             stop = min(n, start + chunk)
-            res = _run_chunk(cfg, params, scen.slice(start, stop), start, dist, pstatic, controller=controller)
+            res = _run_chunk(cfg, loop, params, scen.slice(start, stop), start, dist, pstatic)
             for name in METRIC_NAMES:
                 metrics[name][start:stop] = np.asarray(getattr(res.metrics, name), np.float64).reshape(-1, n_dist)
             bar.update(stop - start)
 
-    if controller in BASELINES or cfg.plant.kind == "physics":
-        stable = np.ones(n, bool)
-    else:
-        design = make_design(plant_from_config(cfg.plant), params, static_from_config(cfg))
-        stable = perturbed_loop_stable(design, *linear_plants(cfg, scen))
-    finite = np.all([np.isfinite(metrics[m]) for m in ("overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm")],
-                    axis=0).all(axis=1)
-    reasons = {
-        "unstable": ~stable,
-        "not_settled": np.isnan(metrics["settling_time_s"]).any(axis=1),
-        "non_finite": ~finite,
-        "overshoot": (metrics["overshoot_pct"] > cfg.montecarlo.overshoot_limit_pct).any(axis=1),
-        # exact: the controller clips u itself, so even float32 never passes the limit as float32 holds it
-        "constraint_violated": (metrics["max_abs_u_pwm"] > np.asarray(max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)),
-                                                                       metrics["max_abs_u_pwm"].dtype)).any(axis=1),
-        "hunting": (metrics["peak_to_peak_mm"] > cfg.montecarlo.hunting_limit_mm).any(axis=1),
-    }
+    stable = np.ones(n, bool)
+    if ctrl.certifiable and cfg.plant.kind != "physics":
+        stable = perturbed_loop_stable(ctrl.design(params, loop.static, plant_from_config(cfg.plant), cfg.plant.Ts),
+                                       *linear_plants(cfg, scen))
+    per = failure_reasons({k: metrics[k] for k in METRIC_NAMES}, overshoot_limit_pct=cfg.montecarlo.overshoot_limit_pct,
+                          u_limit=max(abs(cfg.mpc.u_min), abs(cfg.mpc.u_max)),
+                          hunting_limit_mm=cfg.montecarlo.hunting_limit_mm)
+    reasons = {k: v.any(axis=1) for k, v in per.items()}
+    reasons["unstable"] = ~stable
 
     envelope = {}
     n_env = min(n, cfg.montecarlo.envelope_scenarios)
     if n_env:
-        res = _run_chunk(cfg, params, scen.slice(0, n_env), 0, dist, pstatic, trajectories=True, controller=controller)
+        res = _run_chunk(cfg, loop.replace(trajectories=True), params, scen.slice(0, n_env), 0, dist, pstatic)
         ys = np.asarray(res.ys, np.float64).reshape(n_env, n_dist, -1)
         t = np.arange(ys.shape[-1]) * cfg.plant.Ts
         for j, r in enumerate(dist):
@@ -170,3 +154,32 @@ def scenarios_csv(res: MonteCarloResult) -> str:
         row += [int(failed[i])] + [int(res.reasons[k][i]) for k in FAILURE_REASONS]
         w.writerow(row)
     return buf.getvalue()
+
+
+def write_outputs(folder, res: MonteCarloResult, summary: dict, cfg: Config) -> None:
+    """``summary.json``, ``scenarios.csv``, ``histograms.png``, ``envelope.png``, ``failures.png``."""
+    from pathlib import Path
+
+    from ngmpc_jax.io import write_json
+    from ngmpc_jax.plotting import plot_envelope, plot_failures, plot_histograms
+
+    folder = Path(folder)
+    label = controllers.get(summary["controller"]).label
+    n = res.scenarios.n
+    write_json(folder / "summary.json", summary)
+    (folder / "scenarios.csv").write_text(scenarios_csv(res))
+    name = Path(cfg.source).name
+    plot_histograms(folder / "histograms.png", res.metrics, METRIC_NAMES, f"{label}, {n} perturbed plants ({name})")
+    if res.envelope:
+        plot_envelope(folder / "envelope.png", res.envelope,
+                      f"{label}: median and p5-p95 of {min(n, cfg.montecarlo.envelope_scenarios)} perturbed plants")
+    plot_failures(folder / "failures.png", summary["failures"], n, f"failures by reason ({label})")
+
+
+def summary_line(res: MonteCarloResult, summary: dict, out_dir: str) -> str:
+    m = summary["metrics"]
+    counts = ", ".join(f"{k} {summary['failures'][k]}" for k in FAILURE_REASONS)
+    fmt = lambda d: "n/a" if d["p50"] is None else f"{d['p50']:.3f} (p95 {d['p95']:.3f})"  # noqa: E731
+    return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {summary['devices']} device(s) in "
+            f"{res.wall_s:.1f} s: failure rate {100 * summary['failure_rate']:.2f} % ({counts}); "
+            f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} %. Wrote {out_dir}/")

@@ -17,7 +17,8 @@ import numpy as np
 
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.config import Config, ConfigError
-from ngmpc_jax.design import Params, Static, make_design, params_from_config, static_from_config
+from ngmpc_jax.design import Params, make_design, params_from_config
+from ngmpc_jax.loop import LoopSpec
 
 from .batch import TuningBatch, make_batch
 from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, scenario_loss,
@@ -51,10 +52,23 @@ class TuningProblem:
     settings: ObjectiveSettings
     batch: TuningBatch
     base: Params
-    static: Static
-    steps: int
-    dtype: str
-    remat: int = 0
+    loop: LoopSpec          # the tuning batch's closed loop (its horizon, dtype and checkpointing)
+
+    @property
+    def static(self):
+        return self.loop.static
+
+    @property
+    def steps(self) -> int:
+        return self.loop.steps
+
+    @property
+    def dtype(self) -> str:
+        return self.loop.dtype
+
+    @property
+    def remat(self) -> int:
+        return self.loop.remat
 
     def params(self, theta) -> Params:
         return to_params(theta, self.base, self.space)
@@ -77,10 +91,9 @@ class TuningProblem:
         return self.loss_of_params(self.params(theta), data)
 
     def rollout(self, p: Params, data: dict, **kw):
-        return rollout(p, data["distances_mm"], data["plant"], data["design_plant"], static=self.static,
-                       steps=self.steps, Ts=self.cfg.plant.Ts, band=self.cfg.experiment.settling_band,
-                       dtype=self.dtype, perturbation=data["perturbation"], perturbation_static=self.batch.pstatic,
-                       **{"remat": self.remat, **kw})
+        """The batch's closed loop under ``p`` (``kw`` replace fields of :attr:`loop`)."""
+        return rollout(self.loop.replace(**kw) if kw else self.loop, p, data["distances_mm"], data["plant"],
+                       data["design_plant"], perturbation=data["perturbation"], perturbation_static=self.batch.pstatic)
 
     def loss_of_params(self, p: Params, data: dict) -> tuple:
         """``(objective, Terms)`` of physical parameters ``p``."""
@@ -138,8 +151,8 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
     # 4096 scenarios peak memory fell from 2.8 GB to 0.9 GB (benchmarks/gradient.py).
     k = t.checkpoint_every
     remat = k if k and T % k == 0 and T > k else 0
-    prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, static_from_config(cfg), T, t.dtype,
-                         remat)
+    loop = LoopSpec.from_config(cfg, "ng-cmpc", steps=T, dtype=t.dtype, remat=remat)
+    prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, loop)
     try:
         prob.theta0()
     except ValueError as exc:

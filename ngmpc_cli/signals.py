@@ -6,7 +6,7 @@ temporary output folder (:func:`ngmpc_jax.io.cleanup_all`), flushes stdout and s
 prints ``<label>: interrupted (SIGINT)`` and leaves with :func:`os._exit`: no interpreter
 teardown runs while XLA's threads are alive (that teardown crashed with SIGSEGV after
 Ctrl-C). A signal the process inherited as ignored (``nohup``, a shell's background job)
-stays ignored. Only for a real process: :func:`ngmpc_jax.cli.main` called with an argument list
+stays ignored. Only for a real process: :func:`ngmpc_cli.main.main` called with an argument list
 (as the tests do) runs in the caller's thread and keeps Python's own KeyboardInterrupt.
 """
 
@@ -32,7 +32,7 @@ def _abort(signum, _frame) -> None:
     for s in EXIT_CODES:  # a second Ctrl-C while cleaning up must not interrupt the cleanup
         signal.signal(s, signal.SIG_IGN)
     try:
-        from .io import cleanup_all
+        from ngmpc_jax.io import cleanup_all
 
         cleanup_all()
     finally:

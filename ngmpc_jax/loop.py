@@ -1,0 +1,62 @@
+"""The frozen specification of a closed loop: which controller, its static settings, the horizon.
+
+:class:`LoopSpec` is built once from a validated config (:meth:`LoopSpec.from_config`) and
+passed to the one harness, :func:`ngmpc_jax.closed_loop.rollout`, as a static argument: the
+call sites no longer unpack ``steps``, ``Ts``, ``band`` or the dtype from the config. Variants
+(float32 Monte Carlo, a shorter tuning horizon, trajectories kept) are
+``dataclasses.replace(spec, ...)`` or keyword arguments of :meth:`from_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .controllers import Controller, get
+
+__all__ = ["LoopSpec"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """Everything static about a closed-loop run (hashable).
+
+    ``controller`` (a registry name or object) with its ``static`` settings; ``steps``
+    samples of ``Ts`` s; ``band``, the settling band as a fraction of the step; ``dtype`` of
+    the controller's arithmetic (the plant is always float64); ``trajectories`` keeps
+    ``(B, T)`` arrays of ``y`` and ``u``; ``smooth`` streams the smooth surrogates of
+    :mod:`ngmpc_jax.metrics` (the tuner's), ``remat = K`` checkpoints the scan in blocks of
+    ``K`` samples (reverse-mode memory ``O(steps / K)``; same numbers).
+    """
+
+    controller: Controller
+    static: object
+    steps: int
+    Ts: float
+    band: float = 0.02
+    dtype: str = "float64"
+    trajectories: bool = False
+    smooth: bool = True
+    remat: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.controller, str):
+            object.__setattr__(self, "controller", get(self.controller))
+        object.__setattr__(self, "steps", int(self.steps))
+        object.__setattr__(self, "Ts", float(self.Ts))
+        object.__setattr__(self, "band", float(self.band))
+        import numpy as np
+
+        object.__setattr__(self, "dtype", str(np.dtype(self.dtype)))
+        object.__setattr__(self, "remat", int(self.remat))
+
+    @classmethod
+    def from_config(cls, cfg, controller: str | Controller = "ng-cmpc", **overrides) -> "LoopSpec":
+        """The loop of ``cfg``'s experiment for ``controller`` (``overrides`` replace fields)."""
+        c = get(controller) if isinstance(controller, str) else controller
+        kw = dict(controller=c, static=c.static(cfg), steps=cfg.steps, Ts=cfg.plant.Ts,
+                  band=cfg.experiment.settling_band, dtype=cfg.experiment.dtype)
+        kw.update(overrides)
+        return cls(**kw)
+
+    def replace(self, **changes) -> "LoopSpec":
+        return dataclasses.replace(self, **changes)
