@@ -46,7 +46,7 @@ def main(argv=None) -> int:
                 rc = 2
                 continue
             for ctrl in args.controllers:
-                res = run_montecarlo(cfg, ng.params_from_config(cfg, controller=ctrl), args.n, args.seed,
+                res = run_montecarlo(cfg, ng.controllers.get(ctrl).params(cfg), args.n, args.seed,
                                      progress=False)
                 s = summarise(res, controller=ctrl, config=str(path), package_version=ng.__version__)
                 (tmp / path.stem / ctrl).mkdir(parents=True, exist_ok=True)

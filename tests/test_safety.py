@@ -126,7 +126,7 @@ def test_montecarlo_on_the_physics_plant_never_reports_rounding_as_a_violation(t
 
     out = tmp_path / "mc"
     rc = main(["montecarlo", str(PAPER.parent / "physics.toml"), "--n", "24", "--seed", "3", "--out", str(out),
-               "--no-progress", "--set", "experiment.duration_s=2", "--set", f'montecarlo.dtype="{dtype}"'])
+               "--no-progress", "--set", "experiment.duration_s=4", "--set", f'montecarlo.dtype="{dtype}"'])
     _, err = capsys.readouterr()
     assert rc == 0, err
     s = json.loads((out / "summary.json").read_text())
