@@ -44,7 +44,7 @@ from . import metrics as _m
 from . import plants
 from ._soa import dot, matvec, split
 from .closed_loop import _FLOAT_FIELDS, RolloutResult
-from .model import Plant
+from .model import Plant, step_response
 from .observer import observer_gain
 from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
 
@@ -88,18 +88,9 @@ def pfc_design(plant: Plant, p: PFCParams, coincidence: tuple, Ts: float) -> PFC
     Ap, Bp, Cp = plant.Ap, plant.Bp, plant.Cp
     L = observer_gain(Ap, Cp, p.poles)
     lam = jnp.exp(-3.0 * Ts / p.clrt_s)
-    rows, S = [], []
-    h_max = max(coincidence)
-    M = jnp.eye(Ap.shape[0], dtype=Ap.dtype)
-    step = jnp.zeros((1, Ap.shape[0]), Ap.dtype)   # Cp sum_{i<h} Ap^i
-    for h in range(1, h_max + 1):
-        step = step + Cp @ M
-        M = Ap @ M
-        if h in coincidence:
-            rows.append((Cp @ M)[0])
-            S.append((step @ Bp)[0, 0])
+    S, F = step_response(Ap, Bp, Cp, coincidence, xp=jnp)
     hs = jnp.asarray(sorted(coincidence), Ap.dtype)
-    return PFCDesign(L, jnp.stack(rows), jnp.stack(S), 1.0 - lam**hs)
+    return PFCDesign(L, F, S, 1.0 - lam**hs)
 
 
 def _pi_step(p: PIParams, anti_windup: str, u_min: float, u_max: float, Ts: float, integ, y, r):

@@ -34,6 +34,7 @@ __all__ = [
     "plant_from_config",
     "augment",
     "augment_np",
+    "step_response",
     "observability_matrix",
     "controllability_matrix",
     "is_observable_np",
@@ -78,6 +79,29 @@ def augment(Ap, Bp, Cp, xp=None):
 def augment_np(Ap, Bp, Cp):
     """NumPy version of :func:`augment`."""
     return augment(np.asarray(Ap, float), np.asarray(Bp, float), np.asarray(Cp, float), xp=np)
+
+
+def step_response(Ap, Bp, Cp, points, xp=None):
+    """Step response and free-response rows of the plant at the samples ``points`` (each >= 1).
+
+    Returns ``(S, F)``: ``S[j] = Cp (sum_{i < h} Ap^i) Bp``, the output ``h`` samples after a
+    unit step of ``u`` from rest, and ``F[j] = Cp Ap^h``, the free response, for the points
+    ``h`` in increasing order. ``Bp (n, 1)``, ``Cp (1, n)``; ``xp`` is the array namespace
+    (``jax.numpy`` by default, traceable; ``numpy`` for the config's checks).
+    """
+    if xp is None:
+        from . import _x64  # noqa: F401, PLC0415
+        import jax.numpy as xp  # noqa: PLC0415
+    rows, S = [], []
+    M = xp.eye(Ap.shape[0], dtype=Ap.dtype)
+    step = xp.zeros((1, Ap.shape[0]), Ap.dtype)   # Cp sum_{i<h} Ap^i
+    for h in range(1, max(points) + 1):
+        step = step + Cp @ M
+        M = Ap @ M
+        if h in points:
+            rows.append((Cp @ M)[0])
+            S.append((step @ Bp)[0, 0])
+    return xp.stack(S), xp.stack(rows)
 
 
 def observability_matrix(A, C, xp=np):
