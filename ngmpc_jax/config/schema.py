@@ -1,0 +1,475 @@
+"""The configuration's schema: every section a frozen dataclass, every field declared once.
+
+Each field carries its default and, in ``dataclasses.field(metadata=meta(...))``, the rule a
+value must satisfy, its unit and a one-line meaning. :mod:`ngmpc_jax.config.parse` validates
+any section from these declarations (and the rules that join fields, each a small function);
+nothing else restates a default or a range.
+
+Rules (``meta(rule=...)``), written as the error message shows them:
+
+* ``"> 0"``, ``">= 1"``, ``"< 1"``, ``"<= 10"``: a comparison;
+* ``"[1, 1000]"``, ``"[0, 1)"``, ``"(0, 1)"``: an interval (numbers may be written ``1e7`` or ``2^32``);
+* a tuple of strings: the allowed choices.
+
+For a vector the rule holds for every entry, for a ``[low, high]`` pair (``tuple[float, float]``)
+for both ends. The message is ``section.key must be RULE[ UNIT][ (WHY)], got VALUE``; ``say``
+replaces the rule's text, ``show_unit`` appends the unit.
+
+Matrices are stored as tuples so the objects are hashable (static arguments of jitted functions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import field
+
+import numpy as np
+
+from ..limits import MIN_KNL_MARGIN, MIN_SPECTRAL_RADIUS_MARGIN, PWM_LIMIT
+
+# Upper bounds, each with its reason (a config past them would run out of memory or for hours).
+PLANT_MAX_ORDER = 20         # ARX models of this rig are order 3; the rank tests raise A to the power n + 1
+_MAX_ABS = "1e6"
+PLANT_MAX_ABS = float(_MAX_ABS)  # |entries| of Ap, Bp, Cp: the observability matrix holds C A^(n+1), which must
+#                                  stay finite (1e6-scale entries of a 20-state model stay below 1e150)
+MPC_MAX_NP = 1000            # the design scans Np prediction steps and the plant's powers A^Np must stay finite
+MPC_MAX_N = 20               # Laguerre terms: eta has N entries; the QP's vertex has N active rows (the paper: 3)
+MPC_MAX_CONSTRAINED = 50     # QP rows (2 m - 1 with rate limits); the in-loop QP runs 3 (rows + N) iterations
+PWM_MAX = PWM_LIMIT          # the valves are driven by an 8-bit PWM: |u| <= 255 counts (ngmpc_jax.limits)
+DELAY_MAX = 100              # perturbations.delay, samples: the delay line is unrolled in the rollout (compile
+#                              time grows ~0.2 s per sample); 100 samples is 1 s at Ts = 10 ms, 50x the paper's 2
+DISTANCES_MAX = 1000         # experiment.distances_mm: every distance multiplies every batch
+CONFIG_MAX_BYTES = 16 * 2**20  # a config is a few kB; refuse to read /dev/zero or a stray archive
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, malformed or out of range.
+
+    The message is one line that names the field (``section.key``).
+    """
+
+
+def meta(rule=None, unit: str = "", doc: str = "", *, why: str | None = None, say: str | None = None,
+         show_unit: bool = False, kind: str | None = None) -> dict:
+    """A field's declaration: its rule, unit and meaning (module docstring). ``kind`` names a
+    special parser of :mod:`ngmpc_jax.config.parse` (otherwise the annotation decides)."""
+    return {"rule": rule, "unit": unit, "doc": doc, "why": why, "say": say, "show_unit": show_unit, "kind": kind}
+
+
+_ABS = dict(rule=f"[-{_MAX_ABS}, {_MAX_ABS}]", why="larger entries overflow the model's rank tests")
+_PWM = f"[{-PWM_LIMIT:g}, {PWM_LIMIT:g}]"
+_DU = f"[{-2 * PWM_LIMIT:g}, {2 * PWM_LIMIT:g}]"
+_DISK = dict(rule="(-1, 1)", say="inside the open unit disk", why="|p| < 1")
+_FLOOR = "the certification floor; ngmpc verify refuses less"
+_SEED = f"[0, {2**32 - 1}]"
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantConfig:
+    Ap: tuple[tuple[float, ...], ...] = field(metadata=meta(**_ABS, doc="state matrix of eq. (1), n x n"))
+    Bp: tuple[float, ...] = field(metadata=meta(**_ABS, doc="input vector of eq. (1), n entries"))
+    Cp: tuple[float, ...] = field(metadata=meta(**_ABS, doc="output vector of eq. (1), n entries"))
+    Ts: float = field(default=0.01, metadata=meta("> 0", "s", "sample time", show_unit=True))
+    supply_pressure_MPa: float = field(default=0.6, metadata=meta("> 0", "MPa", "supply pressure (gauge)"))
+    stroke_mm: float = field(default=200.0, metadata=meta("> 0", "mm", "cylinder stroke", show_unit=True))
+    kind: str = field(default="arx", metadata=meta(("arx", "physics"), "", "the simulated plant: the identified "
+                                                   "model (Ap, Bp, Cp) or the physics model of [physics_plant]"))
+
+    @property
+    def n(self) -> int:
+        return len(self.Ap)
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    Np: int = field(default=20, metadata=meta(f"[1, {MPC_MAX_NP}]", "samples", "prediction horizon",
+                                              why="the design scans the horizon"))
+    N: int = field(default=3, metadata=meta(f"[1, {MPC_MAX_N}]", "", "number of Laguerre terms",
+                                            why="Laguerre terms"))
+    alpha: float = field(default=0.1, metadata=meta("[0, 1)", "", "Laguerre scaling factor"))
+    R: float = field(default=0.1, metadata=meta("> 0", "", "weight on eta (eq. 19)"))
+    u_min: float = field(default=-PWM_LIMIT, metadata=meta(
+        _PWM, "PWM counts", "lower valve command limit", why=f"the valves' PWM is 8-bit: |u| <= {PWM_LIMIT:g} counts"))
+    u_max: float = field(default=PWM_LIMIT, metadata=meta(
+        _PWM, "PWM counts", "upper valve command limit", why=f"the valves' PWM is 8-bit: |u| <= {PWM_LIMIT:g} counts"))
+    n_constrained: int = field(default=1, metadata=meta(
+        f"[1, {MPC_MAX_CONSTRAINED}]", "samples", "samples over which the limits are enforced (eq. 26)",
+        why="QP rows; the in-loop QP's cost grows with them"))
+    du_min: float | None = field(default=None, metadata=meta(
+        _DU, "PWM counts per sample", "lower rate limit (optional)", show_unit=True,
+        why=f"the widest move inside {_PWM}"))
+    du_max: float | None = field(default=None, metadata=meta(
+        _DU, "PWM counts per sample", "upper rate limit (optional)", show_unit=True,
+        why=f"the widest move inside {_PWM}"))
+    qp_iterations: int = field(default=0, metadata=meta("[0, 1000]", "", "QP iteration limit",
+                                                        why="0: automatic"))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObserverConfig:
+    poles: tuple[float, ...] = field(metadata=meta(**_DISK, doc="observer poles, one per augmented state (n + 1)"))
+
+
+@dataclasses.dataclass(frozen=True)
+class NonlinearGainConfig:
+    k: float = field(default=12.0, metadata=meta(">= 0", "1/mm", "steepness of k_nl (eq. 27)", why="k = 0 is CMPC"))
+    e_max: float = field(default=0.1, metadata=meta("> 0", "mm", "saturation of the error in k_nl (eq. 28)",
+                                                    show_unit=True))
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    distances_mm: tuple[float, ...] = field(default=(50.0, 100.0, 150.0), metadata=meta(
+        None, "mm", "step distances, each inside the stroke"))
+    duration_s: float = field(default=20.0, metadata=meta("> 0", "s", "length of one experiment", show_unit=True))
+    settling_band: float = field(default=0.02, metadata=meta("(0, 1)", "", "settling band, fraction of the step"))
+    dtype: str = field(default="float64", metadata=meta(("float32", "float64"), "", "controller arithmetic"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    """A scalar distribution: ``fixed`` (value), ``uniform`` (low, high), ``normal`` (mean, std),
+    ``lognormal`` (mean, sigma of the logarithm), ``choice`` (values, p)."""
+
+    dist: str = "fixed"
+    value: float = 0.0
+    low: float = 0.0
+    high: float = 0.0
+    mean: float = 0.0
+    std: float = 0.0
+    sigma: float = 0.0
+    values: tuple[float, ...] = ()
+    p: tuple[float, ...] = ()
+
+    @property
+    def is_fixed(self) -> bool:
+        return self.dist == "fixed"
+
+    def support_max(self) -> float:
+        """Largest value a draw can take (inf for unbounded distributions)."""
+        if self.dist == "fixed":
+            return self.value
+        if self.dist == "uniform":
+            return self.high
+        if self.dist == "choice":
+            return max(self.values)
+        return math.inf
+
+
+# The parameters of each kind of distribution, in the order a config lists them.
+DISTRIBUTIONS = {"fixed": ("value",), "uniform": ("low", "high"), "normal": ("mean", "std"),
+                 "lognormal": ("mean", "sigma"), "choice": ("values", "p")}
+
+# Family -> (nominal value, lower bound of its parameters, integer?, meaning). The one place
+# the nominal (unperturbed) value of each family is written.
+PERTURBATION_FAMILIES = {
+    "gain": (1.0, 0.0, False, "multiplicative drive gain (payload, supply pressure)"),
+    "gain_extend": (1.0, 0.0, False, "extra gain factor for u > 0"),
+    "gain_retract": (1.0, 0.0, False, "extra gain factor for u < 0"),
+    "pole_shift": (0.0, -math.inf, False, "additive shift of each plant pole"),
+    "deadzone_extend": (0.0, 0.0, False, "valve dead-zone for u > 0, PWM counts"),
+    "deadzone_retract": (0.0, 0.0, False, "valve dead-zone for u < 0, PWM counts"),
+    "delay": (0, 0, True, "transport delay, samples"),
+    "stiction": (0.0, 0.0, False, "drive below which the rod holds, PWM counts"),
+    "coulomb": (0.0, 0.0, False, "Coulomb friction loss, PWM counts"),
+    "encoder_mm": (0.0, 0.0, False, "encoder resolution, mm (0: none)"),
+    "noise_std_mm": (0.0, 0.0, False, "measurement noise standard deviation, mm"),
+    # Families of the physics plant (plant.kind = "physics"); appended, so the streams above keep their seeds.
+    "payload_kg": (0.0, 0.0, False, "payload on the rod, kg (physics plant)"),
+    "supply_scale": (1.0, 0.0, False, "factor on the gauge supply pressure (physics plant)"),
+    "friction_scale": (1.0, 0.0, False, "factor on every friction force (physics plant)"),
+    "conductance_scale": (1.0, 0.0, False, "factor on both valves' sonic conductance (physics plant)"),
+}
+# Families that act only on one kind of plant (the others, delay, encoder and noise, act on both).
+LINEAR_ONLY_FAMILIES = ("gain", "gain_extend", "gain_retract", "pole_shift", "deadzone_extend", "deadzone_retract",
+                        "stiction", "coulomb")
+PHYSICS_ONLY_FAMILIES = ("payload_kg", "supply_scale", "friction_scale", "conductance_scale")
+
+
+def nominal(family: str):
+    """The nominal (unperturbed) value of a perturbation family."""
+    return PERTURBATION_FAMILIES[family][0]
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbationsConfig:
+    families: tuple[tuple[str, Distribution], ...] = field(default=(), metadata=meta(
+        kind="families", doc="one distribution per family of PERTURBATION_FAMILIES (absent: nominal)"))
+    pwm_quantise: bool = field(default=False, metadata=meta(doc="round u to whole PWM counts"))
+    end_stops: bool = field(default=False, metadata=meta(doc="the rod stops at 0 and at the stroke"))
+
+    def get(self, name: str) -> Distribution:
+        for k, v in self.families:
+            if k == name:
+                return v
+        return Distribution("fixed", value=float(nominal(name)))
+
+
+def _pos(default, unit, doc, **kw):
+    return field(default=default, metadata=meta("> 0", unit, doc, **kw))
+
+
+def _nonneg(default, unit, doc, **kw):
+    return field(default=default, metadata=meta(">= 0", unit, doc, **kw))
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsPlantConfig:
+    """The physics model of the rig (:mod:`ngmpc_jax.physics`), used when ``plant.kind = "physics"``.
+
+    Stroke, supply pressure (gauge) and ``Ts`` come from ``[plant]``. The defaults are this
+    rig's (paper, section 2), calibrated as docs/physics-plant.md describes; each is argued
+    in configs/physics.toml.
+    """
+
+    bore_mm: float = _pos(40.0, "mm", "bore: ISO 15552 pairs the paper's 16 mm rod with a 40 mm bore")
+    rod_mm: float = _pos(16.0, "mm", "the paper's rod diameter")
+    dead_volume_1_cm3: float = _pos(5.0, "cm3", "ports, cushion and the valve's outlet (valves on the cylinder ends)")
+    dead_volume_2_cm3: float = _pos(5.0, "cm3", "dead volume of chamber 2")
+    moving_mass_kg: float = _pos(1.01, "kg", "piston, rod and the encoder's laser-stripe fixture (calibrated)")
+    atmosphere_kPa: float = _pos(101.325, "kPa", "atmospheric pressure")
+    temperature_K: float = _pos(293.15, "K", "supply and chamber air at room temperature")
+    kappa: float = field(default=1.2, metadata=meta("(1, 1.4]", "", "polytropic exponent",
+                                                    why="between isothermal and adiabatic"))
+    conductance_dm3_s_bar: float = _nonneg(0.0414, "dm3/(s bar)", "ISO 6358 sonic conductance C of each valve "
+                                           "path (calibrated)")
+    critical_ratio: float = field(default=0.35, metadata=meta("[0, 0.999)", "", "ISO 6358 b of a small poppet "
+                                                              "solenoid valve"))
+    valve_delay_ms: float = _nonneg(1.63, "ms", "opening delay: shorter PWM pulses do not open the valve (calibrated)")
+    pwm_period_ms: float = _pos(10.0, "ms", "one PWM period per control sample")
+    coulomb_N: float = _nonneg(5.8, "N", "seal friction, under 1 % of the 754 N a 40 mm bore makes (calibrated)")
+    static_N: float = _nonneg(6.82, "N", "breakaway force (calibrated)")
+    stribeck_velocity_mm_s: float = _pos(10.0, "mm/s", "Stribeck velocity")
+    viscous_N_s_m: float = _nonneg(24.6, "N s/m", "viscous friction (calibrated)")
+    friction: str = field(default="exact", metadata=meta(("exact", "smooth"), "", "exact stick/slip, or smooth "
+                                                         "(tanh; for gradients)"))
+    smooth_velocity_mm_s: float = _pos(10.0, "mm/s", "tanh width of the smooth friction (6 % of full speed)")
+    substeps: int = field(default=10, metadata=meta("[1, 1000]", "", "integrator steps per sample (1 ms)"))
+    initial_position_mm: float = _nonneg(0.0, "mm", "the experiments start fully retracted")
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloConfig:
+    overshoot_limit_pct: float = _nonneg(10.0, "%", "a scenario overshooting more than this fails", show_unit=True)
+    hunting_limit_mm: float = _pos(0.5, "mm", "peak-to-peak of y over the last second above this: hunting",
+                                   show_unit=True)
+    chunk_size: int = field(default=16384, metadata=meta(">= 1", "", "scenarios per chunk"))
+    envelope_scenarios: int = field(default=256, metadata=meta(">= 0", "", "scenarios whose trajectories make the "
+                                                               "envelope plot"))
+    dtype: str = field(default="float32", metadata=meta(("float32", "float64"), "", "controller arithmetic"))
+
+
+TUNABLE = ("k", "e_max", "R", "alpha", "poles")
+
+
+@dataclasses.dataclass(frozen=True)
+class PIConfig:
+    """The PI baseline (the paper gives no gains; these are starting points, not the paper's)."""
+
+    kp: float = _nonneg(5.0, "PWM counts per mm", "proportional gain")
+    ki: float = _nonneg(1.0, "PWM counts per (mm s)", "integral gain")
+    anti_windup: str = field(default="clamping", metadata=meta(("clamping", "back-calculation"), "", "anti-windup"))
+    kaw: float = _nonneg(1.0, "1/s", "back-calculation gain")
+
+
+@dataclasses.dataclass(frozen=True)
+class PFCOConfig:
+    """The PFC-O baseline (the paper gives no parameters; starting points, not the paper's)."""
+
+    clrt_s: float = _pos(0.5, "s", "closed-loop response time", show_unit=True)
+    coincidence: tuple[int, ...] = field(default=(10,), metadata=meta(
+        "[1, 200]", "samples", "coincidence points", show_unit=True, why="the design unrolls the horizon"))
+    observer_poles: tuple[float, ...] = field(default=(0.5, 0.55, 0.6), metadata=meta(
+        **_DISK, doc="internal-model observer, one pole per plant state"))
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningWeights:
+    """Weights of the tuning objective's terms (see :mod:`tuning.objective`)."""
+
+    itae: float = _nonneg(1.0, "", "integral of time x |error|")
+    overshoot: float = _nonneg(0.1, "", "soft overshoot, %")
+    settling: float = _nonneg(1.0, "", "soft settling time, s")
+    effort: float = _nonneg(0.0, "", "mean (u / 255)^2")
+    chatter: float = _nonneg(0.01, "", "mean (du / 255)^2")
+    noise: float = _nonneg(0.1, "", "noise-driven command standard deviation, % of full scale")
+    stability: float = _nonneg(10.0, "", "penalty outside the certified region")
+
+
+@dataclasses.dataclass(frozen=True)
+class GridAxis:
+    """One grid axis: ``n`` points from ``low`` to ``high`` (``scale`` linear or log), or ``values``.
+
+    For ``poles`` the value is the first (slowest-listed) observer pole; the others keep
+    their spacing from ``observer.poles``.
+    """
+
+    name: str
+    low: float | None = field(default=None, metadata=meta(doc="first point"))
+    high: float | None = field(default=None, metadata=meta(doc="last point"))
+    n: int | None = field(default=None, metadata=meta("[2, 10000]", "", "number of points"))
+    scale: str = field(default="linear", metadata=meta(("linear", "log"), "", "spacing of the points"))
+    values: tuple[float, ...] | None = field(default=None, metadata=meta(doc="the points, instead of a range"))
+
+    def points(self) -> np.ndarray:
+        if self.values is not None:
+            return np.asarray(self.values, np.float64)
+        if self.scale == "log":
+            return np.geomspace(self.low, self.high, self.n)
+        return np.linspace(self.low, self.high, self.n)
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig:
+    """``ngmpc grid``: a Cartesian product of the axes (``mode = "grid"``) or ``samples``
+    uniform (log-uniform for ``scale = "log"``) draws inside their ranges (``mode = "random"``)."""
+
+    mode: str = field(default="grid", metadata=meta(("grid", "random"), "", "product of the axes, or random draws"))
+    samples: int = field(default=256, metadata=meta("[1, 1e7]", "", "random draws (mode = 'random')"))
+    seed: int = field(default=0, metadata=meta("[0, 2^32)", "", "seed of the random draws"))
+    chunk_size: int = field(default=64, metadata=meta(">= 1", "", "points per chunk"))
+    axes: tuple[GridAxis, ...] = field(default=(
+        GridAxis("k", 2.0, 40.0, 13, "log"),
+        GridAxis("e_max", 0.01, 1.0, 13, "log"),
+    ), metadata=meta(kind="axes", doc="one axis per tunable parameter: the keys of [tuning.grid] not above"))
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """``ngmpc tune``: parameters, bounds, optimiser, objective, margins, scenario batch."""
+
+    tuned: tuple[str, ...] = field(default=TUNABLE, metadata=meta(TUNABLE, "", "the tuned parameters", kind="names"))
+    k: tuple[float, float] = field(default=(0.5, 40.0), metadata=meta("> 0", "1/mm", "bounds of k",
+                                                                      why="log-scaled"))
+    e_max: tuple[float, float] = field(default=(0.01, 5.0), metadata=meta("> 0", "mm", "bounds of e_max",
+                                                                         why="log-scaled"))
+    R: tuple[float, float] = field(default=(1e-3, 10.0), metadata=meta("> 0", "", "bounds of R", why="log-scaled"))
+    alpha: tuple[float, float] = field(default=(0.0, 0.9), metadata=meta("[0, 1)", "", "bounds of alpha"))
+    poles: tuple[float, float] = field(default=(0.0, 0.95), metadata=meta("(-1, 1)", "", "bounds of the observer "
+                                                                         "poles"))
+    optimizer: str = field(default="adam", metadata=meta(("adam", "sgd"), "", "optimiser"))
+    learning_rate: float = field(default=0.15, metadata=meta("> 0", "", "learning rate"))
+    schedule: str = field(default="cosine", metadata=meta(("constant", "cosine", "exponential"), "",
+                                                          "learning-rate schedule"))
+    steps: int = field(default=150, metadata=meta("[1, 100000]", "", "optimiser steps"))
+    clip_norm: float = field(default=1.0, metadata=meta("> 0", "", "gradient clipping (global norm)"))
+    restarts: int = field(default=4, metadata=meta("[1, 1024]", "", "restarts, run together"))
+    restart_spread: float = field(default=1.0, metadata=meta(">= 0", "", "std of the random restarts around the "
+                                                             "start, in theta units"))
+    patience: int = field(default=25, metadata=meta("[1, 100000]", "", "steps without improvement before stopping"))
+    rel_tol: float = field(default=1e-4, metadata=meta(">= 0", "", "relative improvement that counts"))
+    gradient: str = field(default="auto", metadata=meta(("auto", "forward", "reverse"), "", "differentiation mode"))
+    n_plants: int = field(default=32, metadata=meta("[0, 1000000]", "", "perturbed plants in the batch"))
+    seed: int = field(default=1, metadata=meta(_SEED, "", "seed of the batch and the restarts"))
+    holdout_seed: int = field(default=1000, metadata=meta(_SEED, "", "seed of the held-out Monte Carlo"))
+    holdout_n: int = field(default=1000, metadata=meta("[1, 10000000]", "", "held-out Monte Carlo scenarios"))
+    dtype: str = field(default="float64", metadata=meta(("float32", "float64"), "", "controller arithmetic"))
+    checkpoint_every: int = field(default=10, metadata=meta("[0, 100000]", "samples", "checkpointed scan blocks"))
+    duration_s: float | None = field(default=None, metadata=meta(
+        ">= 1", "s", "horizon of the tuning batch (default: experiment.duration_s)", show_unit=True,
+        why="the steady-state window is the last second"))
+    aggregation: str = field(default="cvar", metadata=meta(("mean", "cvar", "smooth_max"), "",
+                                                           "across scenarios"))
+    cvar_beta: float = field(default=0.8, metadata=meta("(0, 1)", "", "CVaR level"))
+    smooth_max_tau: float = field(default=0.1, metadata=meta("> 0", "", "smooth-max temperature"))
+    spectral_radius_margin: float = field(default=MIN_SPECTRAL_RADIUS_MARGIN, metadata=meta(
+        f"[{MIN_SPECTRAL_RADIUS_MARGIN:g}, 1)", "", "certified: rho(k_nl = 1) <= 1 - margin", why=_FLOOR))
+    knl_margin: float = field(default=MIN_KNL_MARGIN, metadata=meta(
+        f"[{MIN_KNL_MARGIN:g}, 10]", "", "certified: (1 + knl_margin) k_nl(e_max) below the bound", why=_FLOOR))
+    weights: TuningWeights = field(default=TuningWeights(), metadata=meta(doc="[tuning.weights]"))
+    grid: GridConfig = field(default=GridConfig(), metadata=meta(doc="[tuning.grid]"))
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """What the controller accepts (:mod:`ngmpc_jax.controller`), mm. ``None``: from the stroke.
+
+    A measurement outside ``[y_min_mm, y_max_mm]`` (default: one stroke beyond either end,
+    which no encoder on the rod can report) is a sensor fault: the valves shut and the
+    observer runs on its model until good samples return. A reference outside
+    ``[r_min_mm, r_max_mm]`` (default: the stroke) is clamped to it.
+    """
+
+    y_min_mm: float | None = field(default=None, metadata=meta(None, "mm", "lowest valid measurement "
+                                                               "(default: -stroke)"))
+    y_max_mm: float | None = field(default=None, metadata=meta(None, "mm", "highest valid measurement "
+                                                               "(default: 2 stroke)"))
+    r_min_mm: float | None = field(default=None, metadata=meta(None, "mm", "lowest reference (default: 0)"))
+    r_max_mm: float | None = field(default=None, metadata=meta(None, "mm", "highest reference (default: stroke)"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    plant: PlantConfig
+    mpc: MPCConfig
+    observer: ObserverConfig
+    nonlinear_gain: NonlinearGainConfig
+    experiment: ExperimentConfig
+    perturbations: PerturbationsConfig = PerturbationsConfig()
+    montecarlo: MonteCarloConfig = MonteCarloConfig()
+    tuning: TuningConfig = TuningConfig()
+    pi: PIConfig = PIConfig()
+    pfc_o: PFCOConfig = PFCOConfig()
+    physics_plant: PhysicsPlantConfig = PhysicsPlantConfig()
+    safety: SafetyConfig = SafetyConfig()
+    source: str = "<dict>"
+
+    def safety_ranges(self) -> tuple[float, float, float, float]:
+        """``(y_min, y_max, r_min, r_max)`` in mm, the defaults filled in from ``plant.stroke_mm``."""
+        return safety_ranges(self.safety, self.plant.stroke_mm)
+
+    @property
+    def steps(self) -> int:
+        """Number of samples in one experiment, round(duration_s / Ts)."""
+        return int(round(self.experiment.duration_s / self.plant.Ts))
+
+
+def safety_ranges(s: SafetyConfig, stroke: float) -> tuple[float, float, float, float]:
+    """``(y_min, y_max, r_min, r_max)`` in mm of ``s``, the unset ones from the stroke."""
+    pick = lambda v, d: d if v is None else v  # noqa: E731
+    return (pick(s.y_min_mm, -stroke), pick(s.y_max_mm, 2.0 * stroke), pick(s.r_min_mm, 0.0), pick(s.r_max_mm, stroke))
+
+
+# Section name -> (dataclass, required?), in the order they are parsed and written.
+SECTIONS: dict[str, tuple[type, bool]] = {
+    "plant": (PlantConfig, True),
+    "mpc": (MPCConfig, True),
+    "observer": (ObserverConfig, True),
+    "nonlinear_gain": (NonlinearGainConfig, True),
+    "experiment": (ExperimentConfig, True),
+    "perturbations": (PerturbationsConfig, False),
+    "montecarlo": (MonteCarloConfig, False),
+    "tuning": (TuningConfig, False),
+    "pi": (PIConfig, False),
+    "pfc_o": (PFCOConfig, False),
+    "physics_plant": (PhysicsPlantConfig, False),
+    "safety": (SafetyConfig, False),
+}
+# Sections later issues add; accepted and kept verbatim so a config written for a
+# newer feature still loads for the commands that do not use it.
+PASSTHROUGH_SECTIONS = frozenset()
+
+
+def default_of(cls: type, name: str):
+    """The declared default of field ``name`` of schema dataclass ``cls``."""
+    return cls.__dataclass_fields__[name].default
+
+
+def view(name: str, source: type, names: tuple[str, ...], *, extra: tuple = (), doc: str = "",
+         namespace: dict | None = None, module: str | None = None) -> type:
+    """A frozen dataclass holding the fields ``names`` of the schema dataclass ``source``,
+    with ``source``'s types, defaults and metadata (not copies), plus ``extra`` fields
+    ``(name, type, dataclasses.field(...))``; ``View.from_config(source_instance, **extra)``
+    picks the fields from a validated section."""
+    own = source.__dataclass_fields__
+    fields = [(n, own[n].type, field(default=own[n].default, metadata=own[n].metadata)) for n in names]
+
+    def from_config(cls, src, **kw):
+        return cls(**{n: getattr(src, n) for n in names}, **kw)
+
+    ns = {"from_config": classmethod(from_config), "__doc__": doc, **(namespace or {})}
+    out = dataclasses.make_dataclass(name, fields + list(extra), frozen=True, namespace=ns)
+    if module is not None:
+        out.__module__ = module
+    return out
