@@ -133,3 +133,23 @@ def test_config_to_dict_round_trips(path):
     again = parse_config(config_to_dict(cfg), source=cfg.source)
     assert isinstance(again, Config) and again == cfg
     assert config_to_dict(again) == config_to_dict(cfg)
+
+
+def test_tuning_settings_are_views_of_the_config():
+    from tuning.objective import ObjectiveSettings
+    from tuning.params import TuningSpace
+    from tuning.tuner import OptimiserSettings
+
+    from ngmpc_jax.config import TuningConfig
+
+    t = TuningConfig()
+    for view in (TuningSpace, OptimiserSettings, ObjectiveSettings):
+        for f in dataclasses.fields(view):
+            if f.name in TuningConfig.__dataclass_fields__:
+                assert f.default == getattr(t, f.name) and f.metadata == TuningConfig.__dataclass_fields__[
+                    f.name].metadata, (view.__name__, f.name)
+    cfg = load_config(PAPER, ["tuning.steps=7", "tuning.R=[0.01, 1.0]"])
+    assert OptimiserSettings.from_config(cfg.tuning).steps == 7
+    assert TuningSpace.from_config(cfg.tuning).R == (0.01, 1.0)
+    with pytest.raises(ConfigError, match=r"^tuning\.R must be \[low, high\] with low > 0"):
+        TuningSpace(R=(0.0, 1.0))

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ngmpc_jax.config import TuningWeights
+from ngmpc_jax.config import TuningConfig, TuningWeights, nominal, view
 from ngmpc_jax.nonlinear_gain import k_nl_max
 
 __all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggregate", "noise_gain",
@@ -58,17 +58,13 @@ AGGREGATIONS = ("mean", "cvar", "smooth_max")
 LossWeights = TuningWeights
 
 
-@dataclasses.dataclass(frozen=True)
-class ObjectiveSettings:
-    """How per-scenario losses become one number, and the certification margins."""
-
-    weights: LossWeights = LossWeights()
-    aggregation: str = "cvar"
-    cvar_beta: float = 0.8
-    smooth_max_tau: float = 0.1
-    spectral_radius_margin: float = 0.02   # certified: rho(k_nl = 1) <= 1 - margin
-    knl_margin: float = 0.2                # certified: (1 + knl_margin) k_nl(e_max) below the bound
-    noise_std_mm: float = 0.0              # measurement noise for the noise term (encoder included)
+# The objective's fields of the config's TuningConfig (its defaults, rules and meanings; no copies),
+# and the measurement noise of the noise term (encoder included; default: the family's nominal value).
+# ObjectiveSettings.from_config(cfg.tuning, noise_std_mm=...) picks them from a validated config.
+ObjectiveSettings = view("ObjectiveSettings", TuningConfig, (
+    "weights", "aggregation", "cvar_beta", "smooth_max_tau", "spectral_radius_margin", "knl_margin"),
+    extra=(("noise_std_mm", float, dataclasses.field(default=float(nominal("noise_std_mm")))),),
+    module=__name__, doc="How per-scenario losses become one number, and the certification margins.")
 
 
 class Terms(NamedTuple):

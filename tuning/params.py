@@ -19,12 +19,10 @@ Untuned parameters keep the values of the base :class:`ngmpc_jax.Params`.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
-from ngmpc_jax.config import TUNABLE
+from ngmpc_jax.config import TUNABLE, TuningConfig, check_fields, view
 from ngmpc_jax.design import Params
 
 __all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE"]
@@ -33,37 +31,20 @@ _LOG = ("k", "e_max", "R")
 _MIN_GAP = 1e-4  # smallest pole spacing, as a fraction of the poles' interval
 
 
-@dataclasses.dataclass(frozen=True)
-class TuningSpace:
-    """Which parameters are tuned, and the bounds of each."""
+_SPACE = ("tuned",) + TUNABLE
 
-    tuned: tuple[str, ...] = ("k", "e_max", "R", "alpha", "poles")
-    k: tuple[float, float] = (0.5, 40.0)
-    e_max: tuple[float, float] = (0.01, 5.0)
-    R: tuple[float, float] = (1e-3, 10.0)
-    alpha: tuple[float, float] = (0.0, 0.9)
-    poles: tuple[float, float] = (0.0, 0.95)
 
-    @classmethod
-    def from_config(cls, tuning) -> "TuningSpace":
-        """From a validated :class:`ngmpc_jax.config.TuningConfig`."""
-        return cls(tuned=tuning.tuned, k=tuning.k, e_max=tuning.e_max, R=tuning.R, alpha=tuning.alpha,
-                   poles=tuning.poles)
+def _check_space(self):
+    """The config's own checks of these fields (ConfigError, a ValueError, naming ``tuning.<field>``)."""
+    check_fields("tuning", TuningConfig, {name: getattr(self, name) for name in _SPACE})
 
-    def __post_init__(self):
-        for name in self.tuned:
-            if name not in TUNABLE:
-                raise ValueError(f"tuning.tuned: {name!r} is not tunable (tunable: {', '.join(TUNABLE)})")
-        for name in _LOG:
-            lo, hi = getattr(self, name)
-            if not 0 < lo < hi:
-                raise ValueError(f"tuning.{name} bounds must satisfy 0 < lo < hi, got [{lo}, {hi}]")
-        lo, hi = self.alpha
-        if not 0 <= lo < hi < 1:
-            raise ValueError(f"tuning.alpha bounds must satisfy 0 <= lo < hi < 1, got [{lo}, {hi}]")
-        lo, hi = self.poles
-        if not -1 < lo < hi < 1:
-            raise ValueError(f"tuning.poles bounds must satisfy -1 < lo < hi < 1, got [{lo}, {hi}]")
+
+# Which parameters are tuned, and the bounds of each: the fields tuned, k, e_max, R, alpha and
+# poles of the config's TuningConfig (its defaults, rules and meanings; no copies), built from a
+# validated config by TuningSpace.from_config(cfg.tuning).
+TuningSpace = view("TuningSpace", TuningConfig, _SPACE, module=__name__,
+                   doc="Which parameters are tuned, and the bounds of each (a view of TuningConfig).",
+                   namespace={"__post_init__": _check_space})
 
 
 def _logit(p):

@@ -33,9 +33,7 @@ def objective_settings(cfg: Config) -> ObjectiveSettings:
     noise = pc.get("noise_std_mm")
     enc = pc.get("encoder_mm")
     sigma = math.hypot(noise.value if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
-    return ObjectiveSettings(weights=t.weights, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
-                             smooth_max_tau=t.smooth_max_tau, spectral_radius_margin=t.spectral_radius_margin,
-                             knl_margin=t.knl_margin, noise_std_mm=sigma)
+    return ObjectiveSettings.from_config(t, noise_std_mm=sigma)
 
 
 def _mean(d) -> float:

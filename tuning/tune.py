@@ -31,11 +31,7 @@ __all__ = ["TuneOutcome", "tune", "certify", "with_params", "optimiser_settings"
 
 
 def optimiser_settings(cfg: Config) -> OptimiserSettings:
-    t = cfg.tuning
-    return OptimiserSettings(optimizer=t.optimizer, learning_rate=t.learning_rate, schedule=t.schedule,
-                             steps=t.steps, clip_norm=t.clip_norm, restarts=t.restarts,
-                             restart_spread=t.restart_spread, patience=t.patience, rel_tol=t.rel_tol,
-                             gradient=t.gradient)
+    return OptimiserSettings.from_config(cfg.tuning)
 
 
 def with_params(cfg: Config, p: Params) -> Config:

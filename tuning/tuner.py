@@ -22,7 +22,6 @@ reverse mode both faster and 3x leaner in memory.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Callable, NamedTuple
 
@@ -31,24 +30,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ngmpc_jax.config import TuningConfig, view
+
 __all__ = ["OptimiserSettings", "TuneResult", "make_optimizer", "make_step", "optimise", "gradient_mode",
            "n_numbers"]
 
 _FORWARD_MAX_PARAMS = 2
 
 
-@dataclasses.dataclass(frozen=True)
-class OptimiserSettings:
-    optimizer: str = "adam"          # adam | sgd
-    learning_rate: float = 0.15
-    schedule: str = "cosine"         # constant | cosine | exponential
-    steps: int = 150
-    clip_norm: float = 1.0
-    restarts: int = 4
-    restart_spread: float = 1.0      # std of the random restarts around the start, in theta units
-    patience: int = 25
-    rel_tol: float = 1e-4
-    gradient: str = "auto"           # auto | forward | reverse
+# The optimiser's fields of the config's TuningConfig (its defaults, rules and meanings; no copies);
+# OptimiserSettings.from_config(cfg.tuning) picks them from a validated config.
+OptimiserSettings = view("OptimiserSettings", TuningConfig, (
+    "optimizer", "learning_rate", "schedule", "steps", "clip_norm", "restarts", "restart_spread", "patience",
+    "rel_tol", "gradient"), module=__name__, doc="How the tuner optimises (a view of TuningConfig).")
 
 
 def make_optimizer(s: OptimiserSettings) -> optax.GradientTransformation:
