@@ -490,7 +490,7 @@ def _cmd_simulate(args, cfg) -> None:
 def _cmd_identify(args, cfg) -> None:
     import tomli_w
 
-    from .config import ConfigError, config_to_dict, parse_config
+    from .config import ConfigError, config_to_dict, replace
     from .identification import Excitation, identify
     from .io import atomic_dir, write_json
     from .plotting import plot_identification
@@ -500,10 +500,9 @@ def _cmd_identify(args, cfg) -> None:
         print(f"note: {cfg.source} has plant.kind = 'arx'; identifying the physics plant of its [physics_plant] section")
     idf = identify(simulated_plant(_physics(cfg)), Excitation(samples=args.samples, seed=args.seed), args.nb, args.nk)
     summary = {**idf.summary(), "config": cfg.source, "seed": args.seed}
-    raw = config_to_dict(cfg)
-    raw["plant"].update(Ap=idf.Ap.tolist(), Bp=idf.Bp.tolist(), Cp=idf.Cp.tolist(), kind="physics")
-    try:
-        parse_config(raw, source="identified.toml")  # the identified model must make a valid design
+    try:  # the identified model must make a valid design
+        raw = config_to_dict(replace(cfg, {"plant.Ap": idf.Ap, "plant.Bp": idf.Bp, "plant.Cp": idf.Cp,
+                                           "plant.kind": "physics"}))
     except ConfigError as exc:
         raise ConfigError(f"the identified model is not usable: {exc}") from None
     header = (f"# ARX(3) identified by `ngmpc identify {cfg.source}` (seed {args.seed}, {args.samples} samples):\n"

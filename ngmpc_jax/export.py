@@ -21,7 +21,7 @@ import numpy as np
 
 from . import dual_qp
 from .certification import certify
-from .config import Config, ConfigError, config_to_dict
+from .config import Config, ConfigError, config_to_dict, replace
 from .controller import controller_init, controller_step
 from .design import Params, make_design, static_from_config
 from .gainfile import SCHEMA, counts_of
@@ -105,10 +105,10 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
     d = make_design(plant, params, static)
     r_mm, y_fault, fault = test_vector_schedule(cfg)
     ys, us, status = record_test_vectors(cfg, params, r_mm, y_fault, fault)
-    config = config_to_dict(cfg)   # with the exported parameters (which may differ from the config's own)
-    config["mpc"].update(alpha=float(params.alpha), R=float(params.R))
-    config["observer"]["poles"] = _l(params.poles)
-    config["nonlinear_gain"].update(k=float(params.k), e_max=float(params.e_max))
+    # The config with the exported parameters (which may differ from the config's own).
+    config = config_to_dict(replace(cfg, {"mpc.alpha": float(params.alpha), "mpc.R": float(params.R),
+                                          "observer.poles": _l(params.poles), "nonlinear_gain.k": float(params.k),
+                                          "nonlinear_gain.e_max": float(params.e_max)}))
     cfg_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     q = d.qp
     y_lo, y_hi, r_lo, r_hi = cfg.safety_ranges()

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ngmpc_jax.baselines import PFCParams, PIParams, baseline_rollout, pfc_params_from_config, pi_params_from_config
-from ngmpc_jax.config import Config, config_to_dict, parse_config
+from ngmpc_jax.config import Config, replace
 
 from .batch import make_batch
 from .objective import aggregate, scenario_loss
@@ -92,8 +92,7 @@ def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineO
     for h in res.history:
         vals = _to_phys({k: jnp.asarray(h["theta"][k][res.restart]) for k in names}, bounds)
         hist.append([h["step"], float(h["loss"][res.restart])] + [float(vals[k]) for k in names])
-    raw = config_to_dict(cfg)
     sec = "pi" if kind == "pi" else "pfc_o"
-    raw[sec].update(tuned)
-    return BaselineOutcome(kind, start, tuned, l0, res.loss, hist, names, parse_config(raw, source=cfg.source),
-                           time.perf_counter() - t0, res.steps_run)
+    tuned_cfg = replace(cfg, {f"{sec}.{k}": v for k, v in tuned.items()})
+    return BaselineOutcome(kind, start, tuned, l0, res.loss, hist, names, tuned_cfg, time.perf_counter() - t0,
+                           res.steps_run)

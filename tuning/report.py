@@ -7,9 +7,8 @@ import io
 import time
 
 import numpy as np
-import tomli_w
 
-from ngmpc_jax.config import config_to_dict
+from ngmpc_jax.config import config_to_toml
 from ngmpc_jax.metrics import METRIC_NAMES
 
 from .tune import TuneOutcome
@@ -30,7 +29,7 @@ def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
     ]
     if out.fell_back:
         head.append("# No certified iterate was found: these are the start gains, unchanged.")
-    return "\n".join(head) + "\n\n" + tomli_w.dumps(config_to_dict(out.tuned_config))
+    return config_to_toml(out.tuned_config, header="\n".join(head) + "\n\n")
 
 
 def losses_matrix(out: TuneOutcome) -> np.ndarray:

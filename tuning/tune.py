@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from ngmpc_jax.certification import certify
-from ngmpc_jax.config import Config, config_to_dict, parse_config
+from ngmpc_jax.config import Config, replace
 from ngmpc_jax.design import Params
 
 from .problem import TuningProblem, make_problem
@@ -36,13 +36,8 @@ def optimiser_settings(cfg: Config) -> OptimiserSettings:
 
 def with_params(cfg: Config, p: Params) -> Config:
     """``cfg`` with k, e_max, R, alpha and the observer poles of ``p`` (validated again)."""
-    raw = config_to_dict(cfg)
-    raw["nonlinear_gain"]["k"] = float(p.k)
-    raw["nonlinear_gain"]["e_max"] = float(p.e_max)
-    raw["mpc"]["R"] = float(p.R)
-    raw["mpc"]["alpha"] = float(p.alpha)
-    raw["observer"]["poles"] = [float(x) for x in np.asarray(p.poles)]
-    return parse_config(raw, source=cfg.source)
+    return replace(cfg, {"nonlinear_gain.k": float(p.k), "nonlinear_gain.e_max": float(p.e_max), "mpc.R": float(p.R),
+                         "mpc.alpha": float(p.alpha), "observer.poles": [float(x) for x in np.asarray(p.poles)]})
 
 
 def evaluate(cfg: Config, p: Params, *, progress: bool = False) -> dict:
