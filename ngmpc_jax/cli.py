@@ -192,7 +192,7 @@ def _cmd_reproduce(args, cfg) -> None:
     cal = cal_found = None
     if not physics:  # the calibrated plant is the linear model with fitted perturbations
         cal = calibrate(cfg)
-        pert, ps = perturbation_of(cal.values, 1)
+        pert, ps = perturbation_of(cal.values, 1, cfg.plant.stroke_mm)
         cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
         cal_found = claims(cal_rows)
         rows = rows + cal_rows

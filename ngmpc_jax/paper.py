@@ -144,14 +144,14 @@ def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
 
 def calibrated_config(cfg: Config, values: dict) -> dict:
     """``cfg`` as a raw dict with ``[perturbations]`` fixed at the calibrated values (no noise, no quantisers)."""
-    from .config import config_to_dict
+    from .config import config_to_dict, nominal
 
     raw = config_to_dict(cfg)
     sec = {"pwm_quantise": False, "end_stops": True}
     for fam, v in values.items():
         sec[fam] = {"dist": "fixed", "value": float(v) if fam != "delay" else int(v)}
     for fam in ("pole_shift", "noise_std_mm", "encoder_mm", "gain_extend"):
-        sec[fam] = {"dist": "fixed", "value": 1.0 if fam == "gain_extend" else 0.0}
+        sec[fam] = {"dist": "fixed", "value": float(nominal(fam))}
     raw["perturbations"] = sec
     raw["montecarlo"]["overshoot_limit_pct"] = cfg.montecarlo.overshoot_limit_pct
     return raw

@@ -13,13 +13,13 @@ import dataclasses
 
 import numpy as np
 
-from .config import PERTURBATION_FAMILIES, Config, Distribution
+from .config import PERTURBATION_FAMILIES, PHYSICS_ONLY_FAMILIES, Config, Distribution, nominal
 
 __all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "perturbation_arrays", "linear_plants", "draw",
            "simulated_plant", "PHYSICS_NOMINAL"]
 
-# Nominal values of the physics plant's perturbation families.
-PHYSICS_NOMINAL = {"payload_kg": 0.0, "supply_scale": 1.0, "friction_scale": 1.0, "conductance_scale": 1.0}
+# Nominal values of the physics plant's perturbation families (from the families table).
+PHYSICS_NOMINAL = {name: nominal(name) for name in PHYSICS_ONLY_FAMILIES}
 
 
 @dataclasses.dataclass
@@ -96,19 +96,19 @@ def perturbation_static(cfg: Config, scen: ScenarioSet):
     else:
         companion = is_companion(np.asarray(cfg.plant.Ap), np.reshape(cfg.plant.Bp, (-1, 1)))
 
-    def on(name, nominal):
-        return bool(np.any(v[name] != nominal))
+    def on(*names):
+        return any(bool(np.any(v[name] != nominal(name))) for name in names)
 
     return PerturbationStatic(
         max_delay=int(np.max(v["delay"])) if scen.n else 0,
         pwm_quantise=cfg.perturbations.pwm_quantise,
-        deadzone=on("deadzone_extend", 0.0) or on("deadzone_retract", 0.0),
-        gain=on("gain", 1.0) or on("gain_extend", 1.0) or on("gain_retract", 1.0),
-        friction=on("stiction", 0.0) or on("coulomb", 0.0),
+        deadzone=on("deadzone_extend", "deadzone_retract"),
+        gain=on("gain", "gain_extend", "gain_retract"),
+        friction=on("stiction", "coulomb"),
         end_stops=cfg.perturbations.end_stops,
         stroke_mm=cfg.plant.stroke_mm,
-        encoder=on("encoder_mm", 0.0),
-        noise=on("noise_std_mm", 0.0),
+        encoder=on("encoder_mm"),
+        noise=on("noise_std_mm"),
         companion=companion,
     )
 

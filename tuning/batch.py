@@ -27,10 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ngmpc_jax.config import Config
+from ngmpc_jax.config import Config, nominal
 from ngmpc_jax.model import Plant, plant_from_config
 from ngmpc_jax.perturbations import Perturbation, PerturbationStatic
-from ngmpc_jax.scenarios import (PHYSICS_NOMINAL, ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static,
+from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static,
                                  simulated_plant)
 
 __all__ = ["TuningBatch", "make_batch", "differentiable_scenarios"]
@@ -69,8 +69,7 @@ def differentiable_scenarios(scen: ScenarioSet) -> ScenarioSet:
 
 def _with_nominal(cfg: Config, scen: ScenarioSet) -> ScenarioSet:
     """Prepend the nominal plant (no perturbation, no noise) as scenario 0."""
-    nominal = {"gain": 1.0, "gain_extend": 1.0, "gain_retract": 1.0, "pole_shift": 0.0, **PHYSICS_NOMINAL}
-    v = {k: np.concatenate([[nominal.get(k, 0.0)], x]) for k, x in scen.values.items()}
+    v = {k: np.concatenate([[nominal(k)], x]) for k, x in scen.values.items()}
     max_pole = float(np.max(np.abs(np.linalg.eigvals(np.asarray(cfg.plant.Ap)))))
     out = ScenarioSet(scen.seed, scen.n + 1, v, np.concatenate([[max_pole], scen.plant_max_pole]))
     if scen.Ap is not None:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ngmpc_jax.closed_loop import rollout
-from ngmpc_jax.config import Config
+from ngmpc_jax.config import Config, nominal
 from ngmpc_jax.design import params_from_config, static_from_config
 from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.paper import paper_table2
@@ -41,22 +41,23 @@ class Calibration:
     evaluated: int
 
 
-def perturbation_of(values: dict, B: int) -> tuple[Perturbation, PerturbationStatic]:
-    """The :class:`Perturbation` of family values (scalars, or ``(B,)`` arrays) for ``B`` scenarios,
-    no noise, no quantisers."""
-    f = lambda name, default: jnp.broadcast_to(jnp.asarray(values.get(name, default), jnp.float64), (B,))  # noqa: E731
-    delay = jnp.broadcast_to(jnp.asarray(np.round(values.get("delay", 0)), jnp.int32), (B,))
-    pert = Perturbation(f("gain", 1.0), f("gain_extend", 1.0), f("gain_retract", 1.0), f("deadzone_extend", 0.0),
-                        f("deadzone_retract", 0.0), delay, f("stiction", 0.0), f("coulomb", 0.0), jnp.zeros(B),
+def perturbation_of(values: dict, B: int, stroke_mm: float) -> tuple[Perturbation, PerturbationStatic]:
+    """The :class:`Perturbation` of family values (scalars, or ``(B,)`` arrays; absent: nominal) for
+    ``B`` scenarios, no noise, no quantisers, end stops at 0 and ``stroke_mm`` (``plant.stroke_mm``)."""
+    f = lambda name: jnp.broadcast_to(jnp.asarray(values.get(name, nominal(name)), jnp.float64), (B,))  # noqa: E731
+    delay = jnp.broadcast_to(jnp.asarray(np.round(values.get("delay", nominal("delay"))), jnp.int32), (B,))
+    pert = Perturbation(f("gain"), f("gain_extend"), f("gain_retract"), f("deadzone_extend"),
+                        f("deadzone_retract"), delay, f("stiction"), f("coulomb"), jnp.zeros(B),
                         jnp.zeros(B), jnp.zeros((B, 2), jnp.uint32))
     ps = PerturbationStatic(max_delay=MAX_DELAY, deadzone=True, gain=True, friction=True, end_stops=True,
-                            stroke_mm=200.0, companion=True)
+                            stroke_mm=stroke_mm, companion=True)
     return pert, ps
 
 
 def _score(cfg: Config, X: np.ndarray, dist: np.ndarray, tr_ref, ts_ref, steps: int):
     n, nd = X.shape[0], dist.size
-    pert, ps = perturbation_of({name: np.repeat(X[:, i], nd) for i, name in enumerate(FAMILIES)}, n * nd)
+    pert, ps = perturbation_of({name: np.repeat(X[:, i], nd) for i, name in enumerate(FAMILIES)}, n * nd,
+                               cfg.plant.stroke_mm)
     res = rollout(params_from_config(cfg, controller="cmpc"), np.tile(dist, n), plant_from_config(cfg.plant),
                   static=static_from_config(cfg), steps=steps, Ts=cfg.plant.Ts, band=cfg.experiment.settling_band,
                   dtype="float32", perturbation=pert, perturbation_static=ps, smooth=False)
