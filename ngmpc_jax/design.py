@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from . import dmpc, model, observer
-from .config import Config
+from .config import Config, MPCConfig, default_of
 from .qp import QPData, qp_data
 
 __all__ = ["Params", "Static", "Design", "make_design", "params_from_config", "static_from_config"]
@@ -44,16 +44,16 @@ class Params(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Static:
-    """Shape-fixing controller settings (static under ``jit``)."""
+    """Shape-fixing controller settings (static under ``jit``); the defaults are ``[mpc]``'s."""
 
-    Np: int = 20
-    N: int = 3
-    n_constrained: int = 1
-    u_min: float = -255.0
-    u_max: float = 255.0
-    du_min: float | None = None
-    du_max: float | None = None
-    qp_iterations: int = 0
+    Np: int = default_of(MPCConfig, "Np")
+    N: int = default_of(MPCConfig, "N")
+    n_constrained: int = default_of(MPCConfig, "n_constrained")
+    u_min: float = default_of(MPCConfig, "u_min")
+    u_max: float = default_of(MPCConfig, "u_max")
+    du_min: float | None = default_of(MPCConfig, "du_min")
+    du_max: float | None = default_of(MPCConfig, "du_max")
+    qp_iterations: int = default_of(MPCConfig, "qp_iterations")
     # Valid measurement and reference ranges, mm (ngmpc_jax.controller): a measurement outside
     # [y_min, y_max] is a sensor fault; a reference outside [r_min, r_max] is clamped.
     y_min: float = -math.inf

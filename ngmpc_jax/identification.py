@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .limits import PWM_LIMIT
+
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
 __all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "estimated_initial_response",
@@ -38,7 +40,7 @@ __all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "
 class Excitation:
     samples: int = 2000
     seed: int = 0
-    amplitude: tuple[float, float] = (70.0, 255.0)   # PWM counts
+    amplitude: tuple[float, float] = (70.0, PWM_LIMIT)   # PWM counts
     length_s: tuple[float, float] = (0.15, 0.6)
     rest_probability: float = 0.2
     low_mm: float = 50.0

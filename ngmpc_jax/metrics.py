@@ -41,6 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import ExperimentConfig, default_of
+from .limits import PWM_LIMIT
+
 __all__ = [
     "StepMetrics",
     "SmoothMetrics",
@@ -150,8 +153,8 @@ def metrics_update(c: MetricsCarry, y, u, du, r, *, Ts: float, band: float,
         lse_max=new_max,
         lse_sum=lse_sum,
         soft_settle=c.soft_settle + dt * jax.nn.sigmoid((jnp.abs(rel) - band) / _SOFT_BAND_W),
-        effort=c.effort + (u / 255.0) ** 2,
-        chatter=c.chatter + (du / 255.0) ** 2,
+        effort=c.effort + (u / PWM_LIMIT) ** 2,
+        chatter=c.chatter + (du / PWM_LIMIT) ** 2,
     )
 
 
@@ -186,7 +189,7 @@ def _first_crossing_np(y: np.ndarray, level: float, Ts: float) -> float:
     return (k - 1 + (level - y0) / (y1 - y0)) * Ts
 
 
-def step_metrics_np(y, u, r: float, Ts: float, band: float = 0.02,
+def step_metrics_np(y, u, r: float, Ts: float, band: float = default_of(ExperimentConfig, "settling_band"),
                     window_s: float = 1.0) -> dict:
     """The exact metrics from stored trajectories ``y (T,)``, ``u (T,)`` with NumPy."""
     y = np.asarray(y, dtype=np.float64)

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._soa import dot
+from .config import PlantConfig, default_of
 from .model import Plant, PlantState, plant_step
 
 __all__ = [
@@ -92,7 +93,7 @@ class PerturbationStatic:
     gain: bool = False
     friction: bool = False
     end_stops: bool = False
-    stroke_mm: float = 200.0
+    stroke_mm: float = default_of(PlantConfig, "stroke_mm")
     encoder: bool = False
     noise: bool = False
     companion: bool = False  # Ap is companion form with Bp = e_n (as displace_poles makes it)

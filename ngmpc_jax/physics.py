@@ -53,6 +53,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import PlantConfig, default_of
+from .limits import PWM_LIMIT
+
 __all__ = ["PhysicsPlant", "PhysicsState", "physics_plant", "physics_init", "physics_output", "physics_step",
            "iso6358_flow", "effective_duty", "volumes", "derivatives", "pressure_force", "mechanical_energy",
            "R_AIR", "RHO0", "T0", "LAMINAR_RATIO", "U_FULL"]
@@ -61,7 +64,7 @@ R_AIR = 287.05        # J/(kg K), dry air
 T0 = 293.15           # K, ISO 8778 reference temperature
 RHO0 = 1.185          # kg/m^3, air density at ISO 8778 reference conditions (100 kPa, 20 C, 65 % RH)
 LAMINAR_RATIO = 0.999  # ISO 6358-1:2013: linear (laminar) flow above this pressure ratio
-U_FULL = 255.0        # PWM counts at 100 % duty
+U_FULL = PWM_LIMIT    # PWM counts at 100 % duty
 
 
 @jax.tree_util.register_dataclass
@@ -94,7 +97,7 @@ class PhysicsPlant:
     x0: object          # m, initial rod position
     substeps: int = dataclasses.field(default=10, metadata=dict(static=True))
     friction: str = dataclasses.field(default="exact", metadata=dict(static=True))
-    Ts: float = dataclasses.field(default=0.01, metadata=dict(static=True))
+    Ts: float = dataclasses.field(default=default_of(PlantConfig, "Ts"), metadata=dict(static=True))
 
     @property
     def h(self) -> float:

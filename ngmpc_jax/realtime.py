@@ -23,6 +23,7 @@ from typing import Mapping
 import numpy as np
 
 from . import dual_qp
+from .limits import PWM_LIMIT
 
 
 def _import_qpsolvers():
@@ -85,8 +86,8 @@ class RealtimeController:
     After each step, ``status`` holds the sample's status bits.
     """
 
-    def __init__(self, gains: Mapping[str, object], *, k: float, e_max: float, u_min: float = -255.0,
-                 u_max: float = 255.0, du_min: float | None = None, du_max: float | None = None,
+    def __init__(self, gains: Mapping[str, object], *, k: float, e_max: float, u_min: float = -PWM_LIMIT,
+                 u_max: float = PWM_LIMIT, du_min: float | None = None, du_max: float | None = None,
                  y_min: float = -math.inf, y_max: float = math.inf, r_min: float = -math.inf,
                  r_max: float = math.inf, solver: str = "piqp", qp: Mapping[str, object] | None = None,
                  K_mpc=None):
@@ -253,7 +254,7 @@ def _polish(facts, G, z_u, l, h, eta_piqp):
     return z, False
 
 
-def valve_duties(u_pwm: float, u_max: float = 255.0) -> tuple[int, int]:
+def valve_duties(u_pwm: float, u_max: float = PWM_LIMIT) -> tuple[int, int]:
     """Map ``u`` in PWM counts to the two valves' 8-bit duties ``(valve1, valve2)``.
 
     ``u > 0`` extends through valve 1, ``u < 0`` retracts through valve 2 (the
@@ -262,7 +263,7 @@ def valve_duties(u_pwm: float, u_max: float = 255.0) -> tuple[int, int]:
     """
     if not math.isfinite(u_pwm):
         raise ValueError(f"u_pwm must be finite, got {u_pwm}")
-    duty = int(min(255, max(0, round(abs(u_pwm) * 255.0 / u_max))))
+    duty = int(min(PWM_LIMIT, max(0, round(abs(u_pwm) * PWM_LIMIT / u_max))))
     return (duty, 0) if u_pwm > 0 else (0, duty)
 
 
