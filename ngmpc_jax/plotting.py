@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .config import ExperimentConfig, default_of  # noqa: E402
+
 __all__ = ["plot_step_responses"]
 
 
@@ -63,15 +65,17 @@ def plot_histograms(path, metrics: dict, names, title: str) -> None:
     plt.close(fig)
 
 
-def plot_envelope(path, envelope: dict, title: str) -> None:
-    """Median and p5-p95 band of the step responses, one colour per distance."""
+def plot_envelope(path, envelope: dict, title: str,
+                  band: float = default_of(ExperimentConfig, "settling_band")) -> None:
+    """Median and p5-p95 band of the step responses, one colour per distance (the time axis ends
+    after the p95 response has entered the settling ``band``)."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     t_end = 0.0
     for r, (t, p5, p50, p95) in sorted(envelope.items()):
         line, = ax.plot(t, p50, label=f"{r:g} mm (median)")
         ax.fill_between(t, p5, p95, color=line.get_color(), alpha=0.25, lw=0)
         ax.axhline(r, color=line.get_color(), lw=0.6, ls="--")
-        inside = np.nonzero(np.abs(p95 - r) > 0.02 * r)[0]
+        inside = np.nonzero(np.abs(p95 - r) > band * r)[0]
         t_end = max(t_end, t[inside[-1]] if inside.size else 0.0)
     ax.set_xlim(0, max(2.0, min(t[-1], 2.0 * t_end + 0.5)))
     ax.set_xlabel("time [s]")
