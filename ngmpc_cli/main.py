@@ -33,7 +33,6 @@ MAX_TRAJECTORY_SAMPLES = 10_000_000  # simulate --out / --trajectory keep y and 
 #                                      distance (~60 bytes per sample in trajectories.csv: 0.6 GB)
 MAX_ENVELOPE_VALUES = 100_000_000  # the Monte Carlo envelope keeps scenarios x distances x samples of y (float64:
 #                                    0.8 GB)
-MAX_DISTANCE_FLAGS = 1000     # --distance, like experiment.distances_mm: each distance multiplies every batch
 
 
 class _Parser(argparse.ArgumentParser):
@@ -324,8 +323,10 @@ def _check_flags(args) -> None:
         if not (1 <= args.nb and 1 <= args.nk and args.nk + args.nb - 1 <= 3):
             raise ConfigError(f"--nb and --nk must satisfy 1 <= nk and nk + nb - 1 <= 3 (ARX(3)), got nb={args.nb}, "
                               f"nk={args.nk}")
-    if args.command == "simulate" and args.distances and len(args.distances) > MAX_DISTANCE_FLAGS:
-        raise ConfigError(f"--distance may be given at most {MAX_DISTANCE_FLAGS} times, got {len(args.distances)}")
+    from ngmpc_jax.config import DISTANCES_MAX  # --distance, like experiment.distances_mm
+
+    if args.command == "simulate" and args.distances and len(args.distances) > DISTANCES_MAX:
+        raise ConfigError(f"--distance may be given at most {DISTANCES_MAX} times, got {len(args.distances)}")
 
 
 def _check_with_config(args, cfg) -> None:

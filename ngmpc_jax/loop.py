@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .config import ExperimentConfig, default_of
 from .controllers import Controller, get
 
 __all__ = ["LoopSpec"]
@@ -32,8 +33,8 @@ class LoopSpec:
     static: object
     steps: int
     Ts: float
-    band: float = 0.02
-    dtype: str = "float64"
+    band: float = default_of(ExperimentConfig, "settling_band")
+    dtype: str = default_of(ExperimentConfig, "dtype")
     trajectories: bool = False
     smooth: bool = True
     remat: int = 0

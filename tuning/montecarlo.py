@@ -172,7 +172,8 @@ def write_outputs(folder, res: MonteCarloResult, summary: dict, cfg: Config) -> 
     plot_histograms(folder / "histograms.png", res.metrics, METRIC_NAMES, f"{label}, {n} perturbed plants ({name})")
     if res.envelope:
         plot_envelope(folder / "envelope.png", res.envelope,
-                      f"{label}: median and p5-p95 of {min(n, cfg.montecarlo.envelope_scenarios)} perturbed plants")
+                      f"{label}: median and p5-p95 of {min(n, cfg.montecarlo.envelope_scenarios)} perturbed plants",
+                      band=cfg.experiment.settling_band)
     plot_failures(folder / "failures.png", summary["failures"], n, f"failures by reason ({label})")
 
 

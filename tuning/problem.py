@@ -18,6 +18,7 @@ import numpy as np
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.config import Config, ConfigError
 from ngmpc_jax.design import Params, make_design, params_from_config
+from ngmpc_jax.limits import PWM_LIMIT
 from ngmpc_jax.loop import LoopSpec
 
 from .batch import TuningBatch, make_batch
@@ -34,9 +35,7 @@ def objective_settings(cfg: Config) -> ObjectiveSettings:
     noise = pc.get("noise_std_mm")
     enc = pc.get("encoder_mm")
     sigma = math.hypot(noise.value if noise.is_fixed else _mean(noise), (enc.value if enc.is_fixed else 0.0) / math.sqrt(12.0))
-    return ObjectiveSettings(weights=t.weights, aggregation=t.aggregation, cvar_beta=t.cvar_beta,
-                             smooth_max_tau=t.smooth_max_tau, spectral_radius_margin=t.spectral_radius_margin,
-                             knl_margin=t.knl_margin, noise_std_mm=sigma)
+    return ObjectiveSettings.from_config(t, noise_std_mm=sigma)
 
 
 def _mean(d) -> float:
@@ -112,7 +111,7 @@ class TuningProblem:
         rho, rho_knl = stability_radii(design, p, s.knl_margin)
         pen = s.weights.stability * stability_penalty(rho, rho_knl, s.spectral_radius_margin)
         u_std = s.noise_std_mm * noise_gain(b.design_plant, design)
-        noise = s.weights.noise * 100.0 * u_std / 255.0
+        noise = s.weights.noise * 100.0 * u_std / PWM_LIMIT
         loss = perf + noise + pen
         return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std), res
 

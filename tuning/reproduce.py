@@ -62,7 +62,7 @@ def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None) -> Re
     if not physics:  # the calibrated plant is the linear model with fitted perturbations
         say("calibrating the linear plant to the paper's CMPC column")
         cal = calibrate(cfg)
-        pert, ps = perturbation_of(cal.values, 1)
+        pert, ps = perturbation_of(cal.values, 1, cfg.plant.stroke_mm)
         cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
         cal_found = claims(cal_rows)
         rows = rows + cal_rows
