@@ -338,11 +338,7 @@ def _check_replay(doc: dict, p: dict) -> None:
     u_file = _arr("test_vectors.u_pwm", tv["u_pwm"], (T,))
     del r, y
     if doc["schema"] == SCHEMA_V1:
-        u_rt, _, _ = replay(doc, "piqp")
-        err = float(np.max(np.abs(u_rt - u_file)))
-        if not err <= REPLAY_TOL:
-            raise GainFileError(f"test_vectors: the real-time controller reproduces u_pwm only to {err:.3g} "
-                                f"(must be {REPLAY_TOL:g})")
+        _replayed(doc, "piqp", u_file, "the real-time controller")
         sat = (np.sum(np.abs(u_file - p["u_max"]) <= REPLAY_TOL), np.sum(np.abs(u_file - p["u_min"]) <= REPLAY_TOL))
         _rule(max(sat) >= MIN_SATURATED, "test_vectors.u_pwm", f"a recording with >= {MIN_SATURATED} samples at a limit",
               int(max(sat)))
@@ -351,19 +347,11 @@ def _check_replay(doc: dict, p: dict) -> None:
     if not isinstance(st_file, list) or len(st_file) != T or not all(
             isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 16 for s in st_file):
         raise GainFileError(f"test_vectors.status must be {T} integers in [0, 15]")
-    u_c, st_c, con = replay(doc, "dual")
-    err = float(np.max(np.abs(u_c - u_file)))
-    if not err <= REPLAY_TOL:
-        raise GainFileError(f"test_vectors: the generated C's algorithm with the file's numbers reproduces u_pwm only to "
-                            f"{err:.3g} (must be {REPLAY_TOL:g})")
+    u_c, st_c, con = _replayed(doc, "dual", u_file, "the generated C's algorithm with the file's numbers")
     if not np.array_equal(st_c, np.asarray(st_file)):
         i = int(np.argmax(st_c != np.asarray(st_file)))
         raise GainFileError(f"test_vectors.status[{i}] is {st_file[i]}, the controller's is {int(st_c[i])}")
-    u_rt, st_rt, _ = replay(doc, "piqp")
-    err = float(np.max(np.abs(u_rt - u_file)))
-    if not err <= REPLAY_TOL:
-        raise GainFileError(f"test_vectors: the real-time controller (piqp) reproduces u_pwm only to {err:.3g} "
-                            f"(must be {REPLAY_TOL:g})")
+    _replayed(doc, "piqp", u_file, "the real-time controller (piqp)")
     got = counts(doc["mpc"], u_c, st_c, con)
     for key, val in got.items():
         if tv[key] != val:
@@ -376,3 +364,12 @@ def _check_replay(doc: dict, p: dict) -> None:
           f">= {MIN_CONSTRAINED} (the recording must exercise the constraints)", got["constrained_samples"])
     _rule(got["fault_samples"] >= MIN_FAULTS, "test_vectors.fault_samples",
           f">= {MIN_FAULTS} (the recording must exercise an invalid measurement)", got["fault_samples"])
+
+
+def _replayed(doc: dict, solver: str, u_file, who: str):
+    """The replay by ``solver``, refused unless it reproduces ``u_pwm`` to :data:`REPLAY_TOL`."""
+    u, st, con = replay(doc, solver)
+    err = float(np.max(np.abs(u - u_file)))
+    if not err <= REPLAY_TOL:
+        raise GainFileError(f"test_vectors: {who} reproduces u_pwm only to {err:.3g} (must be {REPLAY_TOL:g})")
+    return u, st, con
