@@ -206,7 +206,7 @@ def _cmd_tune(args, cfg) -> None:
     from tuning.report import summary_line, write_tune_outputs
     from tuning.tune import tune
 
-    out = tune(cfg, progress=not args.no_progress)
+    out = tune(cfg, progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     with atomic_dir(args.out) as tmp:
         write_tune_outputs(tmp, out, cfg, __version__)
     print(summary_line(out, args.out))

@@ -114,6 +114,39 @@ def closed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, g=1.0, xp=np):
     return xp.concatenate([xp_rows, xh_rows, u_row[None, :]], axis=0)
 
 
+def delayed_loop_matrix(Ap, Bp, Cp, A, B, C, K_mpc, K_obs, gain, delay: int, D: int, xp=np):
+    """The linearised loop of a perturbed plant: gain ``gain`` on the drive and ``delay`` whole
+    samples of transport delay (``0 <= delay <= D``), with the nominal controller at ``k_nl = 1``.
+
+    State ``[xp (n); xhat (n+1); w (max(D, 1))]`` with ``w_j = u(k-1-j)``: ``du = -K_mpc xhat``,
+    ``u(k) = w_0 + du``, the plant is driven by ``gain u(k - delay)``, the observer sees the
+    plant's true output. Its eigenvalues are the roots of the Jury test's characteristic
+    polynomial (:func:`ngmpc_jax.stability.perturbed_loop_stable`), plus zeros for unused
+    delay states. ``delay`` may be traced (one-hot selection; ``xp = jax.numpy``).
+    """
+    Ap = xp.asarray(Ap)
+    n = Ap.shape[0]
+    na = n + 1
+    W = max(int(D), 1)
+    dt = Ap.dtype
+    Bp, Cp = xp.reshape(xp.asarray(Bp), (n, 1)), xp.reshape(xp.asarray(Cp), (1, n))
+    B, C, Ko = (xp.reshape(xp.asarray(x), s) for x, s in ((B, (na, 1)), (C, (1, na)), (K_obs, (na, 1))))
+    K = xp.reshape(xp.asarray(K_mpc), (1, na))
+    e0 = xp.concatenate([xp.ones((1,), dt), xp.zeros((W - 1,), dt)])[None, :]          # w_0
+    # u(k) as a row over [xp, xhat, w]
+    u_row = xp.concatenate([xp.zeros((1, n), dt), -K, e0], axis=1)
+    du_row = xp.concatenate([xp.zeros((1, n), dt), -K, xp.zeros((1, W), dt)], axis=1)
+    # u(k - d): u(k) for d = 0, else w_{d-1}
+    delay = xp.asarray(delay)
+    sel = (xp.arange(1, W + 1, dtype=delay.dtype) == delay).astype(dt)[None, :]
+    v_row = xp.where(delay == 0, u_row, xp.concatenate([xp.zeros((1, n + na), dt), sel], axis=1))
+    xp_rows = xp.concatenate([Ap, xp.zeros((n, na + W), dt)], axis=1) + gain * (Bp @ v_row)
+    xh_rows = xp.concatenate([Ko @ Cp, xp.asarray(A) - Ko @ C, xp.zeros((na, W), dt)], axis=1) + B @ du_row
+    shift = xp.concatenate([xp.zeros((W - 1, n + na), dt), xp.eye(W - 1, W, dtype=dt)], axis=1)
+    w_rows = xp.concatenate([u_row, shift], axis=0)
+    return xp.concatenate([xp_rows, xh_rows, w_rows], axis=0)
+
+
 def spectral_radius(M) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 

@@ -30,8 +30,8 @@ import numpy as np
 from ngmpc_jax.config import Config, nominal
 from ngmpc_jax.model import Plant, plant_from_config
 from ngmpc_jax.perturbations import Perturbation, PerturbationStatic
-from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, perturbation_arrays, perturbation_static,
-                                 simulated_plant)
+from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
+                                 perturbation_static, simulated_plant)
 
 __all__ = ["TuningBatch", "make_batch", "differentiable_scenarios"]
 
@@ -47,6 +47,8 @@ class TuningBatch:
     pstatic: PerturbationStatic
     n_plants: int                    # perturbed plants (the nominal one not counted)
     n_distances: int
+    linear: dict | None = None       # the batch's linearised plants (Ap, Bp, Cp, gain, delay), one per plant
+    max_delay: int = 0               # (linear plant only; None for the physics plant)
 
     @property
     def size(self) -> int:
@@ -54,8 +56,11 @@ class TuningBatch:
 
     def data(self) -> dict:
         """The arrays, as the explicit ``data`` argument of a loss (not captured as constants)."""
-        return {"distances_mm": self.distances_mm, "perturbation": self.perturbation, "plant": self.plant,
-                "design_plant": self.design_plant}
+        d = {"distances_mm": self.distances_mm, "perturbation": self.perturbation, "plant": self.plant,
+             "design_plant": self.design_plant}
+        if self.linear is not None:
+            d["linear"] = self.linear
+        return d
 
 
 def differentiable_scenarios(scen: ScenarioSet) -> ScenarioSet:
@@ -96,4 +101,14 @@ def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = 
     nominal = plant_from_config(cfg.plant)
     # The physics plant's exact stick/slip makes the loss discontinuous in the gains: tune on its smooth variant.
     plant = simulated_plant(cfg, scen, nd, friction="smooth" if differentiable else None)
-    return TuningBatch(jnp.asarray(np.tile(dist, scen.n)), plant, nominal, pert, pstatic, n_plants, nd)
+    linear, max_delay = None, 0
+    if cfg.plant.kind == "arx":  # the Jury test's view of each plant, for the robust-stability term
+        Ap, Bp, Cp, gain, delay = linear_plants(cfg, scen)
+        S = scen.n
+        linear = {"Ap": jnp.asarray(np.broadcast_to(Ap, (S,) + np.shape(Ap)[-2:])),
+                  "Bp": jnp.asarray(np.broadcast_to(Bp, (S,) + np.shape(Bp)[-2:])),
+                  "Cp": jnp.asarray(np.broadcast_to(Cp, (S,) + np.shape(Cp)[-2:])),
+                  "gain": jnp.asarray(gain, jnp.float64), "delay": jnp.asarray(delay, jnp.int32)}
+        max_delay = int(np.max(delay)) if S else 0
+    return TuningBatch(jnp.asarray(np.tile(dist, scen.n)), plant, nominal, pert, pstatic, n_plants, nd, linear,
+                       max_delay)

@@ -26,6 +26,11 @@ Terms of the parameters alone (the nominal linear loop, no rollout):
   the term is ``w_noise 100 sigma H2 / 255``, the
   noise-driven command standard deviation in % of full scale. (Noisy scenarios in the batch add the
   same effect through ``chatter``; this term measures it without sampling error.)
+* robust stability :func:`robust_radius`: the largest spectral radius of the batch's
+  linearised perturbed loops (each plant's gain, poles and delay; the Monte Carlo's Jury
+  test), penalised like the nominal radius (same weight and margin). Without it the tuner
+  drove R to its lower bound and left 1.8 % of held-out plants (16 % of plants 1.5x outside
+  the training ranges) linearly unstable, where Table 1's gains left none.
 * stability :func:`stability_radii`: the spectral radius of the nominal loop at
   ``k_nl = 1`` and at ``k_nl = (1 + knl_margin) k_nl(e_max)``. By the separation
   principle (:mod:`ngmpc_jax.stability`) it is ``max(rho(A - B K_g), max |poles|)``, so
@@ -49,7 +54,7 @@ from ngmpc_jax.config import TuningConfig, TuningWeights, nominal, view
 from ngmpc_jax.nonlinear_gain import k_nl_max
 
 __all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggregate", "noise_gain",
-           "stability_radii", "stability_penalty", "AGGREGATIONS"]
+           "stability_radii", "stability_penalty", "robust_radius", "AGGREGATIONS"]
 
 AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
@@ -77,6 +82,7 @@ class Terms(NamedTuple):
     rho: object              # nominal spectral radius at k_nl = 1
     rho_knl: object          # at (1 + knl_margin) k_nl(e_max)
     noise_u_std_pwm: object  # sigma H2
+    rho_robust: object = 0.0  # the largest over the batch's linearised perturbed loops (0: not computed)
 
 
 def scenario_loss(smooth, w: LossWeights):
@@ -118,6 +124,20 @@ def stability_radii(design, params, knl_margin: float):
         return jnp.maximum(jnp.max(jnp.abs(jnp.linalg.eigvals(_regulator(design, g)))), obs)
 
     return rho(jnp.asarray(1.0, design.A.dtype)), rho((1.0 + knl_margin) * k_nl_max(params.k, params.e_max))
+
+
+def robust_radius(design, linear: dict, max_delay: int):
+    """The largest spectral radius over the batch's linearised perturbed loops (gain, poles and
+    delay of each plant, the nominal controller at ``k_nl = 1``): the Monte Carlo's Jury test
+    (``unstable``), as a number the objective can keep below the margin. Physics plants: 0."""
+    from ngmpc_jax.design_np import delayed_loop_matrix
+
+    def rho(Ap, Bp, Cp, gain, delay):
+        M = delayed_loop_matrix(Ap, Bp, Cp, design.A, design.B, design.C, design.K_mpc, design.K_obs, gain, delay,
+                                max_delay, xp=jnp)
+        return jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
+
+    return jnp.max(jax.vmap(rho)(linear["Ap"], linear["Bp"], linear["Cp"], linear["gain"], linear["delay"]))
 
 
 def stability_penalty(rho, rho_knl, margin: float):

@@ -22,7 +22,7 @@ from ngmpc_jax.limits import PWM_LIMIT
 from ngmpc_jax.loop import LoopSpec
 
 from .batch import TuningBatch, make_batch
-from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, scenario_loss,
+from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, robust_radius, scenario_loss,
                         stability_penalty, stability_radii)
 from .params import TuningSpace, to_params, to_theta
 
@@ -110,10 +110,15 @@ class TuningProblem:
         design = make_design(b.design_plant, p, self.static)
         rho, rho_knl = stability_radii(design, p, s.knl_margin)
         pen = s.weights.stability * stability_penalty(rho, rho_knl, s.spectral_radius_margin)
+        rho_rob = jnp.zeros((), jnp.float64)
+        if "linear" in data:
+            rho_rob = robust_radius(design, data["linear"], b.max_delay)
+            pen = pen + s.weights.stability * (jnp.maximum(rho_rob - (1.0 - s.spectral_radius_margin), 0.0)
+                                               / s.spectral_radius_margin) ** 2
         u_std = s.noise_std_mm * noise_gain(b.design_plant, design)
         noise = s.weights.noise * 100.0 * u_std / PWM_LIMIT
         loss = perf + noise + pen
-        return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std), res
+        return loss, Terms(loss, perf, noise, pen, rho, rho_knl, u_std, rho_rob), res
 
     def certified(self, terms: Terms):
         """Traceable: nominal radius and k_nl margin both met (see :mod:`tuning.objective`)."""

@@ -43,10 +43,22 @@ def history_csv(out: TuneOutcome) -> str:
     w = csv.writer(buf, lineterminator="\n")
     R = res.best_loss.size
     w.writerow(["step", "loss", *out.names, "certified", "spectral_radius", *[f"loss_restart_{i}" for i in range(R)]])
-    i = res.restart
+    i = res.restart if res.restart >= 0 else int(np.argmin(res.best_loss))  # -1: the population's best won
     for h, row in zip(res.history, out.param_history[:, i]):
+        rho = "" if h["aux"] is None else repr(float(h["aux"].rho[i]))
         w.writerow([h["step"], repr(float(h["loss"][i])), *[repr(float(x)) for x in row],
-                    int(h["ok"][i]), repr(float(h["aux"].rho[i])), *[repr(float(x)) for x in h["loss"]]])
+                    int(h["ok"][i]), rho, *[repr(float(x)) for x in h["loss"]]])
+    return buf.getvalue()
+
+
+def population_csv(pop) -> str:
+    """``generation, evaluations, time_s, best_loss, generation_best_loss, sigma`` of the population search."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["generation", "evaluations", "time_s", "best_loss", "generation_best_loss", "sigma"])
+    for h in pop.history:
+        w.writerow([h["generation"], h["evals"], f"{h['time_s']:.3f}", repr(h["best_loss"]), repr(h["gen_best_loss"]),
+                    repr(h["sigma"])])
     return buf.getvalue()
 
 
@@ -68,10 +80,8 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
     o0, o1 = out.objective_start, out.objective_tuned
     t = out.timing
     L = [f"# Tuning report: {cfg_source}", ""]
-    L += [f"Gradient tuner: {t['steps_run']} steps ({'early stop on a plateau' if out.result.stopped_early else 'all steps'}), "
-          f"{out.result.best_loss.size} restarts, {t['gradient_mode']}-mode gradients; the best certified iterate came "
-          f"from restart {out.result.restart} at step {out.result.step}."
-          + (" **No certified iterate was found; the start gains are kept.**" if out.fell_back else ""), ""]
+    L += [_method_line(out) + (" **No certified iterate was found; the start gains are kept.**" if out.fell_back
+                                else ""), ""]
     L += ["## Parameters", ""] + _params_table(out) + [""]
     L += ["## Objective on the training batch", "",
           "| term | start | tuned |", "|---|---|---|"]
@@ -96,6 +106,10 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
                 s = m["metrics"][name]
                 L.append(f"| {name} | {tag} | {_fmt(s['p5'], '.4g')} | {_fmt(s['p50'], '.4g')} | "
                          f"{_fmt(s['p95'], '.4g')} | {_fmt(s['max'], '.4g')} |")
+    if out.generalisation is not None:
+        from .generalisation import generalisation_md
+
+        L += [""] + generalisation_md(out.generalisation)
     L += ["", "## Certification (NumPy float64, nominal model)", "",
           "| check | start | tuned | limit |", "|---|---|---|---|",
           f"| spectral radius at k_nl = 1 | {c0['spectral_radius']:.5f} | {c1['spectral_radius']:.5f} | <= {c1['spectral_radius_limit']:.5f} |",
@@ -110,9 +124,29 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
     return "\n".join(L)
 
 
+def _method_line(out: TuneOutcome) -> str:
+    t, res, pop = out.timing, out.result, out.population
+    grad = (f"gradient tuner: {t['steps_run']} steps ({'early stop on a plateau' if res.stopped_early else 'all steps'}), "
+            f"{res.best_loss.size} restarts, {t['gradient_mode']}-mode gradients")
+    if t.get("method", "gradient") == "gradient":
+        return (f"Method `gradient`: {grad}; the best certified iterate came from restart {res.restart} at step "
+                f"{res.step}.")
+    popl = (f"population search: CMA-ES, {pop.generations} generations of {pop.evaluations // max(pop.generations, 1)} "
+            f"candidates, each generation one batched rollout ({pop.evaluations} evaluations in {pop.wall_s:.1f} s, "
+            f"best certified objective {pop.loss:.6g})")
+    if t["method"] == "population":
+        return f"Method `population`: {popl}."
+    won = "the population's best (the refinement did not improve on it)" if res.restart < 0 else (
+        f"restart {res.restart} of the refinement at step {res.step}")
+    return f"Method `hybrid`: {popl}; then the {grad} from its best distinct candidates. The winner: {won}."
+
+
 def summary_line(out: TuneOutcome, out_dir: str) -> str:
     o0, o1 = out.objective_start["loss"], out.objective_tuned["loss"]
-    s = (f"Tuned {', '.join(out.names)} in {out.timing['steps_run']} steps ({out.timing['total_s']:.0f} s): robust "
+    t = out.timing
+    how = (f"{t['steps_run']} steps" if out.population is None else
+           f"{out.population.generations} generations" + (f" + {t['steps_run']} steps" if t["method"] == "hybrid" else ""))
+    s = (f"Tuned {', '.join(out.names)} ({t.get('method', 'gradient')}: {how}, {t['total_s']:.0f} s): robust "
          f"objective {o0:.4g} -> {o1:.4g} ({100 * (o1 - o0) / o0:+.1f} %); ")
     if out.before is not None:
         mb, ma = out.before["montecarlo"], out.after["montecarlo"]
@@ -133,6 +167,14 @@ def tune_summary(out: TuneOutcome) -> dict:
          "certification": out.certification, "timing": out.timing, "fell_back": out.fell_back}
     if out.before is not None:
         d["holdout"] = {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}
+    if out.generalisation is not None:
+        g = out.generalisation
+        d["generalisation"] = {"n": g["n"], "seed": g["seed"], "ood_seed": g["ood_seed"], "ood_factor": g["ood_factor"],
+                               "widened": g["widened"], "verdict": g["verdict"],
+                               "held_out": {k: {"failure_rate": v["failure_rate"], "metrics": v["metrics"]}
+                                            for k, v in g["held_out"].items()},
+                               "ood": {k: {"failure_rate": v["failure_rate"], "metrics": v["metrics"]}
+                                       for k, v in g["ood"].items()}}
     return d
 
 
@@ -162,6 +204,8 @@ def write_tune_outputs(folder, out: TuneOutcome, cfg, version: str) -> None:
     name = Path(cfg.source).name
     (folder / "tuned.toml").write_text(tuned_toml(out, cfg.source, version))
     (folder / "history.csv").write_text(history_csv(out))
+    if out.population is not None:
+        (folder / "population.csv").write_text(population_csv(out.population))
     (folder / "report.md").write_text(report_md(out, cfg.source))
     write_json(folder / "summary.json", tune_summary(out))
     plot_loss(folder / "loss.png", losses_matrix(out), out.result.restart, f"tuning objective ({name})")

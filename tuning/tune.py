@@ -27,7 +27,7 @@ from ngmpc_jax.design import Params
 from .problem import TuningProblem, make_problem
 from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
 
-__all__ = ["TuneOutcome", "tune", "certify", "with_params", "optimiser_settings", "evaluate"]
+__all__ = ["TuneOutcome", "tune", "run_tuner", "certify", "with_params", "optimiser_settings", "evaluate"]
 
 
 def optimiser_settings(cfg: Config) -> OptimiserSettings:
@@ -68,11 +68,35 @@ class TuneOutcome:
     timing: dict
     fell_back: bool               # no certified iterate: the start is returned
     param_history: np.ndarray     # (steps, restarts, len(names)) physical values per step
+    population: object = None     # the population search (tuning.method population or hybrid), else None
+    generalisation: dict | None = None  # tuning.generalisation: held-out and widened plants, three gain sets
 
 
 def _terms(fn, prob: TuningProblem, p: Params) -> dict:
     loss, terms = fn(p, prob.data())
     return {k: float(v) for k, v in terms._asdict().items()}
+
+
+def _start_and_tuned_terms(prob: TuningProblem, res, pop, fell_back: bool) -> tuple[dict, dict]:
+    """The objective's terms of the start and of the tuned gains on the training batch.
+
+    With a population search its batched evaluator is compiled already: both go through it in
+    one call (padded to the population size), not through a second compiled objective.
+    """
+    if pop is None:
+        terms_of = jax.jit(prob.loss_of_params)  # one compile for both
+        tuned = prob.base if fell_back else prob.params(res.theta)
+        return _terms(terms_of, prob, prob.base), _terms(terms_of, prob, tuned)
+    from .population import flatten, unflatten
+
+    theta0 = prob.theta0()
+    x0 = flatten(theta0)
+    x1 = x0 if fell_back else flatten(res.theta)
+    lam = len(pop.history) and pop.evaluations // pop.generations
+    X = np.stack([x0, x1] + [x1] * (lam - 2))
+    _, _, aux = pop.evaluate(unflatten(X, theta0), prob.data())
+    row = lambda i: {k: float(np.asarray(v)[i]) for k, v in aux._asdict().items()}  # noqa: E731
+    return row(0), row(1)
 
 
 def param_columns(prob: TuningProblem) -> list[str]:
@@ -92,15 +116,70 @@ def param_row(prob: TuningProblem, p: Params) -> list[float]:
     return row
 
 
-def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=print) -> TuneOutcome:
-    """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes."""
-    t0 = time.perf_counter()
-    prob = make_problem(cfg)
+HYBRID_POPULATION_SHARE = 0.5   # of a wall-time budget, for the hybrid's population phase
+
+
+def run_tuner(prob: TuningProblem, cfg: Config, *, progress: bool = False, budget_s: float | None = None):
+    """The configured tuner (``tuning.method``) on ``prob``: ``(TuneResult, PopulationResult | None)``.
+
+    ``gradient``: optax from the start and ``restarts - 1`` random restarts. ``population``:
+    CMA-ES, one batched rollout per generation. ``hybrid``: the population search, then the
+    gradient tuner from its ``restarts`` best distinct certified candidates. ``budget_s``
+    bounds the population phase's wall time (the benchmark's equal-time comparison).
+    """
+    from .population import batched_loss, flatten, population_search, uniform_explorer, unflatten
+
+    t = cfg.tuning
     s = optimiser_settings(cfg)
     data = prob.data()
-    theta0 = restart_starts(prob.theta0(), s.restarts, s.restart_spread, cfg.tuning.seed)
+    theta0 = prob.theta0()
+    t0 = time.perf_counter()
+    deadline = None if budget_s is None else t0 + budget_s
+    if t.method == "gradient":
+        starts = restart_starts(theta0, s.restarts, s.restart_spread, t.seed)
+        return optimise(prob.loss, starts, data, s, certified=prob.certified, progress=progress,
+                        deadline=deadline), None
+    pop_budget = budget_s if (budget_s is None or t.method == "population") else HYBRID_POPULATION_SHARE * budget_s
+    evaluate = batched_loss(prob.loss, prob.certified)
+    pop = population_search(prob.loss, prob.certified, theta0, data, popsize=t.population, generations=t.generations,
+                            sigma0=t.sigma0, seed=t.seed, budget_s=pop_budget, keep=s.restarts, progress=progress,
+                            explore=uniform_explorer(theta0), explore_generations=t.explore_generations,
+                            evaluate=evaluate)
+    if t.method == "population":
+        return _population_as_result(pop, theta0), pop
+    # hybrid: the gradient tuner from the population's best distinct certified candidates (the start if none)
+    seeds = [x for _, x in pop.top] or [flatten(theta0)]
+    while len(seeds) < s.restarts:
+        seeds.append(seeds[len(seeds) % len(pop.top or [0])])
+    starts = unflatten(np.stack(seeds[:s.restarts]), theta0)
+    res = optimise(prob.loss, starts, data, s, certified=prob.certified, progress=progress, deadline=deadline)
+    if not res.loss <= pop.loss:  # the refinement never went below the population's best: keep that
+        res = res._replace(theta=pop.theta, loss=pop.loss, restart=-1, step=-1)
+    return res, pop
+
+
+def _population_as_result(pop, theta0: dict) -> TuneResult:
+    """A population search in the gradient tuner's result shape: one 'restart', one row per generation."""
+    from .population import unflatten
+
+    hist = [{"step": h["generation"], "loss": np.asarray([h["best_loss"]]),
+             "theta": {k: np.asarray(v)[None] for k, v in unflatten(h["theta"], theta0).items()},
+             "ok": np.asarray([np.isfinite(h["best_loss"])]), "aux": None} for h in pop.history]
+    return TuneResult(theta=pop.theta, loss=pop.loss, restart=0, step=len(pop.history) - 1, history=hist,
+                      best_loss=np.asarray([pop.loss]), stopped_early=False, steps_run=pop.generations,
+                      compile_s=pop.compile_s, wall_s=pop.wall_s, mode="population")
+
+
+def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=None) -> TuneOutcome:
+    """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes (none by default)."""
+    log = log or (lambda msg: None)
+    t0 = time.perf_counter()
+    prob = make_problem(cfg)
     t_setup = time.perf_counter() - t0
-    res = optimise(prob.loss, theta0, data, s, certified=prob.certified, progress=progress)
+    res, pop = run_tuner(prob, cfg, progress=progress)
+    if res.stopped_early:
+        log(f"tune: stopped after {res.steps_run} of {cfg.tuning.steps} steps: no restart improved by "
+            f"{cfg.tuning.rel_tol:g} (relative) in {cfg.tuning.patience} steps")
     fell_back = not math.isfinite(res.loss)
     tuned = prob.base if fell_back else prob.params(res.theta)
     tuned = Params(*(np.asarray(x, np.float64) for x in tuned))
@@ -108,22 +187,31 @@ def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, l
     cert0 = certify(cfg, prob.base)
     cert = certify(cfg, tuned)
     tuned_cfg = with_params(cfg, tuned)
-    terms_of = jax.jit(prob.loss_of_params)  # one compile for both
-    obj0, obj1 = _terms(terms_of, prob, prob.base), _terms(terms_of, prob, tuned)
+    obj0, obj1 = _start_and_tuned_terms(prob, res, pop, fell_back)
     t_cert = time.perf_counter() - t1
     before = after = None
     t2 = time.perf_counter()
+    general = None
     if evaluate_holdout:
+        from .generalisation import generalisation
+
         before = evaluate(cfg, prob.base, progress=progress)
         after = evaluate(tuned_cfg, tuned, progress=progress)
+        log("tune: the start, the start with k = 0 and the tuned gains on held-out and widened plants")
+        general = generalisation(cfg, prob.base, tuned, held_out={"start": before["montecarlo"],
+                                                                  "tuned": after["montecarlo"]}, progress=progress)
     t_eval = time.perf_counter() - t2
     stacked = {k: np.stack([h["theta"][k] for h in res.history]) for k in res.history[0]["theta"]}
     phys = jax.jit(jax.vmap(jax.vmap(prob.params)))(stacked)
-    cols = [np.asarray(getattr(phys, n), np.float64).reshape(len(res.history), s.restarts, -1)
-            for n in prob.space.tuned]
+    R = int(np.shape(res.history[0]["loss"])[0])
+    cols = [np.asarray(getattr(phys, n), np.float64).reshape(len(res.history), R, -1) for n in prob.space.tuned]
     param_history = np.concatenate(cols, axis=-1)
     timing = {"setup_s": t_setup, "compile_s": res.compile_s, "optimise_s": res.wall_s - res.compile_s,
               "certify_s": t_cert, "holdout_s": t_eval, "total_s": time.perf_counter() - t0,
-              "steps_run": res.steps_run, "gradient_mode": res.mode, "devices": len(jax.devices())}
+              "steps_run": res.steps_run, "gradient_mode": res.mode, "devices": len(jax.devices()),
+              "method": cfg.tuning.method}
+    if pop is not None:
+        timing.update(population_s=pop.wall_s, population_compile_s=pop.compile_s, generations=pop.generations,
+                      evaluations=pop.evaluations)
     return TuneOutcome(prob.base, tuned, tuned_cfg, res, obj0, obj1, cert0, cert, before, after,
-                       param_columns(prob), timing, fell_back, param_history)
+                       param_columns(prob), timing, fell_back, param_history, pop, general)

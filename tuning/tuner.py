@@ -126,15 +126,19 @@ def _take(tree, i):
 
 
 def optimise(loss_fn: Callable, theta0: dict, data, s: OptimiserSettings, *, certified: Callable,
-             progress: bool = True, on_step: Callable | None = None) -> TuneResult:
-    """Run the tuner from ``theta0`` (each leaf with a leading restart axis ``R``) on ``data``."""
+             progress: bool = True, on_step: Callable | None = None, deadline: float | None = None) -> TuneResult:
+    """Run the tuner from ``theta0`` (each leaf with a leading restart axis ``R``) on ``data``.
+
+    ``deadline`` (a ``time.perf_counter()`` value) stops it after the step that passes it.
+    """
     # optax mixes its int32 step count with Python floats; keep standard promotion for it
     # even when the caller runs JAX with strict promotion (as the tests do).
     with jax.numpy_dtype_promotion("standard"):
-        return _optimise(loss_fn, theta0, data, s, certified=certified, progress=progress, on_step=on_step)
+        return _optimise(loss_fn, theta0, data, s, certified=certified, progress=progress, on_step=on_step,
+                         deadline=deadline)
 
 
-def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step) -> TuneResult:
+def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step, deadline) -> TuneResult:
     from tqdm.auto import tqdm
 
     n = n_numbers(_take(theta0, 0))
@@ -177,6 +181,8 @@ def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step) -> Tune
                 on_step(history[-1])
             if k + 1 >= s.patience and np.all(since >= s.patience):
                 stopped = True
+                break
+            if deadline is not None and time.perf_counter() >= deadline:
                 break
     i = int(np.argmin(best))
     return TuneResult(theta=_take(best_theta, i), loss=float(best[i]), restart=i, step=int(best_step[i]),

@@ -348,6 +348,17 @@ class TuningConfig:
     alpha: tuple[float, float] = field(default=(0.0, 0.9), metadata=meta("[0, 1)", "", "bounds of alpha"))
     poles: tuple[float, float] = field(default=(0.0, 0.95), metadata=meta("(-1, 1)", "", "bounds of the observer "
                                                                          "poles"))
+    method: str = field(default="population", metadata=meta(("gradient", "population", "hybrid"), "", "the tuner: "
+                        "gradient (optax from the start and random restarts), population (CMA-ES, each generation one "
+                        "batched rollout) or hybrid (population, then gradient from its best candidates); the default "
+                        "won benchmarks/tuners.py (docs/performance.md)"))
+    population: int = field(default=48, metadata=meta("[4, 4096]", "", "candidates per generation (population and "
+                                                      "hybrid)"))
+    generations: int = field(default=20, metadata=meta("[1, 100000]", "", "generations of the population search"))
+    sigma0: float = field(default=1.0, metadata=meta("> 0", "", "initial step size of the population search, in "
+                                                     "theta units"))
+    explore_generations: int = field(default=2, metadata=meta("[0, 100000]", "", "first generations drawn over the "
+                                                              "whole search space (then CMA-ES from the best)"))
     optimizer: str = field(default="adam", metadata=meta(("adam", "sgd"), "", "optimiser"))
     learning_rate: float = field(default=0.15, metadata=meta("> 0", "", "learning rate"))
     schedule: str = field(default="cosine", metadata=meta(("constant", "cosine", "exponential"), "",

@@ -1,0 +1,167 @@
+"""The population and hybrid tuners, the robust-stability term and the generalisation check:
+against known optima, per-candidate evaluations, the Jury test and hand-computed ranges."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ngmpc_jax as ng
+from tuning.generalisation import OOD_FACTOR, widen
+from tuning.population import CMAES, batched_loss, flatten, population_search, uniform_explorer, unflatten
+from tuning.problem import make_problem
+
+from .conftest import PAPER
+
+SHORT = ("experiment.duration_s=2.0", "tuning.n_plants=3")
+
+
+def _cfg(*overrides):
+    return ng.load_config(PAPER, list(overrides))
+
+
+@pytest.mark.parametrize("n", [2, 8, 20])
+def test_cmaes_finds_the_minimum_of_an_ill_conditioned_quadratic(n):
+    """f(x) = sum 10^(6 i/(n-1)) (x_i - 1)^2 (condition 1e6): CMA-ES must learn the scaling."""
+    scale = 10.0 ** (6.0 * np.arange(n) / max(n - 1, 1))
+    f = lambda X: np.sum(scale * (X - 1.0) ** 2, axis=-1)  # noqa: E731
+    es = CMAES(np.zeros(n), 1.0, seed=3)
+    for _ in range(400 + 60 * n):
+        X = es.ask()
+        es.tell(X, f(X))
+    assert np.max(np.abs(es.mean - 1.0)) < 1e-4
+
+
+def test_cmaes_is_deterministic_for_a_seed():
+    runs = []
+    for _ in range(2):
+        es = CMAES(np.ones(4), 0.5, 16, seed=11)
+        for _ in range(5):
+            X = es.ask()
+            es.tell(X, np.sum(X**2, axis=1))
+        runs.append(es.mean.copy())
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_flatten_round_trips():
+    theta = {"k": np.asarray(0.3), "poles": np.asarray([0.1, -0.2, 0.4, 0.0])}
+    x = flatten(theta)
+    back = unflatten(np.stack([x, 2 * x]), theta)
+    assert np.array_equal(np.asarray(back["poles"])[1], 2 * theta["poles"]) and np.shape(back["k"]) == (2,)
+
+
+def test_batched_evaluation_equals_one_candidate_at_a_time():
+    prob = make_problem(_cfg(*SHORT))
+    data, theta0 = prob.data(), prob.theta0()
+    X = flatten(theta0)[None] + 0.4 * np.random.default_rng(0).standard_normal((6, flatten(theta0).size))
+    f, ok, _ = batched_loss(prob.loss, prob.certified)(unflatten(X, theta0), data)
+    single = jax.jit(prob.loss)
+    for i in range(6):
+        loss, terms = single(unflatten(X[i], theta0), data)
+        assert float(f[i]) == pytest.approx(float(loss), rel=1e-12)
+        assert bool(ok[i]) == bool(prob.certified(terms))
+
+
+def test_population_search_recovers_planted_gains():
+    """Targets made by (k, R) = (3, 0.5); the search starts at (1, 0.05) and must land near the truth."""
+    from tuning.params import TuningSpace, to_params, to_theta
+
+    cfg = _cfg("experiment.duration_s=1.5")
+    plant = ng.plant_from_config(cfg.plant)
+    static = ng.static_from_config(cfg)
+    dist = jnp.asarray([40.0, 120.0])
+    loop = ng.LoopSpec("ng-cmpc", static, 150, cfg.plant.Ts, trajectories=True)
+    truth = ng.params_from_config(cfg)._replace(k=jnp.asarray(3.0), R=jnp.asarray(0.5))
+    target = ng.rollout(loop, truth, dist, plant).ys
+    space = TuningSpace(tuned=("k", "R"))
+    base = ng.params_from_config(cfg)._replace(k=jnp.asarray(1.0), R=jnp.asarray(0.05))
+
+    def loss(theta, _data):
+        ys = ng.rollout(loop, to_params(theta, base, space), dist, plant).ys
+        v = jnp.mean((ys - target) ** 2)
+        return v, v
+
+    res = population_search(loss, lambda aux: jnp.isfinite(aux), to_theta(base, space), None, popsize=16,
+                            generations=40, sigma0=1.0, seed=0)
+    p = to_params(res.theta, base, space)
+    assert float(p.k) == pytest.approx(3.0, rel=2e-2) and float(p.R) == pytest.approx(0.5, rel=2e-2)
+
+
+def test_uniform_explorer_spreads_over_the_bounds():
+    from tuning.params import TuningSpace, to_params
+
+    space = TuningSpace()
+    base = ng.params_from_config(_cfg())
+    theta0 = make_problem(_cfg(*SHORT)).theta0()
+    X = uniform_explorer(theta0)(np.random.default_rng(1), 4000)
+    p = to_params(unflatten(X, theta0), base, space)
+    k = np.asarray(p.k)
+    lo, hi = space.k
+    # log-uniform: the median of log k sits in the middle of [log lo, log hi]
+    assert np.median(np.log(k)) == pytest.approx(0.5 * (np.log(lo) + np.log(hi)), abs=0.1)
+    poles = np.asarray(p.poles)
+    assert np.all(np.diff(poles, axis=1) > 0) and poles.min() >= space.poles[0] and poles.max() <= space.poles[1]
+
+
+def test_hybrid_and_population_return_certified_gains_no_worse_than_the_start():
+    from tuning.tune import run_tuner
+
+    for method in ("population", "hybrid"):
+        cfg = _cfg(*SHORT, f'tuning.method="{method}"', "tuning.population=8", "tuning.generations=3",
+                   "tuning.steps=3", "tuning.restarts=2")
+        prob = make_problem(cfg)
+        res, pop = run_tuner(prob, cfg)
+        loss0, terms0 = jax.jit(prob.loss)(prob.theta0(), prob.data())
+        assert res.loss <= float(loss0) + 1e-12 and pop.generations == 3
+        _, terms = jax.jit(prob.loss)(res.theta, prob.data())
+        assert bool(prob.certified(terms))
+
+
+def test_robust_radius_is_the_jury_test(paper_cfg):
+    """The objective's robust radius crosses 1 exactly where the Monte Carlo's Jury test says unstable."""
+    from ngmpc_jax.scenarios import draw_scenarios, linear_plants
+    from ngmpc_jax.stability import perturbed_loop_stable
+    from tuning.objective import robust_radius
+
+    params = ng.params_from_config(paper_cfg)._replace(R=jnp.asarray(0.0011), alpha=jnp.asarray(0.0),
+                                                         k=jnp.asarray(1.2), e_max=jnp.asarray(0.012),
+                                                         poles=jnp.asarray([0.62, 0.6201, 0.6202, 0.621]))
+    d = ng.make_design(ng.plant_from_config(paper_cfg.plant), params, ng.static_from_config(paper_cfg))
+    Ap, Bp, Cp, gain, delay = linear_plants(paper_cfg, draw_scenarios(paper_cfg, 600, 1000))
+    jury = perturbed_loop_stable(d, Ap, Bp, Cp, gain, delay)
+    assert 0 < np.sum(~jury) < 600   # these aggressive gains are unstable on some plants
+    lin = {"Ap": jnp.asarray(Ap), "Bp": jnp.asarray(Bp), "Cp": jnp.asarray(Cp), "gain": jnp.asarray(gain),
+           "delay": jnp.asarray(delay, jnp.int32)}
+    rho = np.array([float(robust_radius(d, jax.tree.map(lambda a, i=i: a[i:i + 1], lin), int(delay.max())))
+                    for i in range(600)])
+    assert np.array_equal(rho < 1.0, jury)
+
+
+def test_widen_moves_every_range_away_from_its_nominal_value(paper_cfg):
+    w = widen(paper_cfg)
+    get = lambda c, f: c.perturbations.get(f)  # noqa: E731
+    g0, g1 = get(paper_cfg, "gain"), get(w, "gain")   # uniform [0.75, 1.15] about 1
+    assert g1.low == pytest.approx(1 - OOD_FACTOR * 0.25) and g1.high == pytest.approx(1 + OOD_FACTOR * 0.15)
+    dz0, dz1 = get(paper_cfg, "deadzone_extend"), get(w, "deadzone_extend")   # about 0, never negative
+    assert dz1.low == 0.0 and dz1.high == pytest.approx(OOD_FACTOR * dz0.high)
+    ps = get(w, "pole_shift")
+    assert ps.std == pytest.approx(OOD_FACTOR * get(paper_cfg, "pole_shift").std)
+    assert max(get(w, "delay").values) > max(get(paper_cfg, "delay").values)
+    assert get(w, "noise_std_mm") == get(paper_cfg, "noise_std_mm")  # fixed values stay
+    assert g0.low == 0.75  # the config itself is untouched
+
+
+def test_generalisation_report_section(paper_cfg):
+    from tuning.generalisation import generalisation, generalisation_md
+
+    cfg = ng.load_config(PAPER, ["experiment.duration_s=2.0", "tuning.holdout_n=16", "montecarlo.envelope_scenarios=0"])
+    p = ng.params_from_config(cfg)
+    g = generalisation(cfg, p, p._replace(R=jnp.asarray(0.05)))
+    assert set(g["held_out"]) == {"start", "start, k = 0", "tuned"} and g["ood_seed"] == g["seed"] + 1
+    text = "\n".join(generalisation_md(g))
+    assert "widened 1.5x" in text and "start, k = 0" in text
+    for where in ("held_out", "ood"):
+        assert set(g["verdict"][where].values()) <= {"beats both", "ties", "does not beat both"}
+    assert math.isfinite(g["held_out"]["tuned"]["failure_rate"])
