@@ -70,8 +70,22 @@ def _single(prob):
     return evaluate
 
 
+def _parts(prob) -> list:
+    """``(group name, TuningProblem)``: one unnamed part, or a gain schedule's groups."""
+    return list(zip(prob.names, prob.parts)) if hasattr(prob, "parts") else [(None, prob)]
+
+
+def _assemble(per: dict):
+    return per[None] if None in per else per
+
+
 def _random_point(prob, rng):
-    """Physical parameters uniform inside the bounds (log-uniform where log-scaled), as theta."""
+    """Physical parameters uniform inside the bounds (log-uniform where log-scaled), as theta
+    (every group's own draw for a schedule)."""
+    return _assemble({name: _random_part(part, rng) for name, part in _parts(prob)})
+
+
+def _random_part(prob, rng):
     import jax.numpy as jnp
 
     from tuning.params import to_theta
@@ -135,24 +149,27 @@ def run_tpe(prob, rec: Recorder, seed: int) -> None:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     ev = _single(prob)
-    sp, base = prob.space, prob.base
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=seed))
 
     def objective(trial):
-        vals = {}
-        for name in sp.tuned:
-            lo, hi = getattr(sp, name)
-            if name == "poles":
-                ps = sorted(trial.suggest_float(f"pole_{i}", lo, hi) for i in range(np.size(base.poles)))
-                vals[name] = jnp.asarray(ps)
-            else:
-                vals[name] = jnp.asarray(trial.suggest_float(name, lo, hi, log=name in ("k", "e_max", "R")))
-        try:
-            theta = to_theta(base._replace(**vals), sp)
-        except ValueError:
-            rec.add(math.inf, False)
-            return 1e12
-        loss, ok = ev(theta)
+        per = {}
+        for group, part in _parts(prob):
+            sp, base = part.space, part.base
+            pre = "" if group is None else group + ":"
+            vals = {}
+            for name in sp.tuned:
+                lo, hi = getattr(sp, name)
+                if name == "poles":
+                    ps = sorted(trial.suggest_float(f"{pre}pole_{i}", lo, hi) for i in range(np.size(base.poles)))
+                    vals[name] = jnp.asarray(ps)
+                else:
+                    vals[name] = jnp.asarray(trial.suggest_float(pre + name, lo, hi, log=name in ("k", "e_max", "R")))
+            try:
+                per[group] = to_theta(base._replace(**vals), sp)
+            except ValueError:
+                rec.add(math.inf, False)
+                return 1e12
+        loss, ok = ev(_assemble(per))
         rec.add(loss, ok)
         return loss if math.isfinite(loss) else 1e12
 
@@ -210,8 +227,13 @@ def main(argv=None) -> int:
     ap.add_argument("--marks", type=float, nargs="+", default=[30.0, 120.0], help="times at which to read the curves")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", default="runs/bench/tuners")
+    ap.add_argument("--schedule", type=int, default=1, metavar="G",
+                    help="tune a gain schedule: one parameter set per group of G groups of distances "
+                         "(tuning.schedule; 8 numbers per group)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.schedule > 1 and {"gradient", "hybrid"} & set(args.methods):
+        ap.error("--schedule: the gradient and hybrid methods take one parameter set only")
 
     from ngmpc_jax.hostdevices import use_host_devices
 
@@ -220,8 +242,11 @@ def main(argv=None) -> int:
     from tuning.problem import make_problem
 
     cfg = ng.load_config(args.config, args.overrides)
-    prob = make_problem(cfg)
-    n = sum(int(np.size(v)) for v in prob.theta0().values())
+    from tuning.population import flatten
+    from tuning.schedule import make_schedule
+
+    prob = make_problem(cfg) if args.schedule == 1 else make_schedule(cfg, args.schedule)
+    n = int(flatten(prob.theta0()).size)
     curves = {m: {} for m in args.methods}
     for seed in args.seeds:
         for m in args.methods:
@@ -234,7 +259,8 @@ def main(argv=None) -> int:
             print(f"tuners: {m} seed {seed}: best {rec.best:.6g} after {rec.evals} evaluations", file=sys.stderr,
                   flush=True)
     summary = _summarise(curves, args.marks)
-    out = {"benchmark": "tuners", "config": args.config, "n_numbers": n, "budget_s": args.budget_s,
+    out = {"benchmark": "tuners", "config": args.config, "overrides": args.overrides, "schedule_groups": args.schedule,
+           "n_numbers": n, "budget_s": args.budget_s,
            "seeds": args.seeds, "summary": summary, **machine()}
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)

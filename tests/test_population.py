@@ -165,3 +165,33 @@ def test_generalisation_report_section(paper_cfg):
     for where in ("held_out", "ood"):
         assert set(g["verdict"][where].values()) <= {"beats both", "ties", "does not beat both"}
     assert math.isfinite(g["held_out"]["tuned"]["failure_rate"])
+
+
+def test_gain_schedule_is_the_weighted_mean_of_separate_problems():
+    """Each group's parameter set only affects its own distances: the schedule's objective equals
+    the scenario-weighted mean of separate single-distance-group problems (built independently),
+    with different parameters per group; with one group it is the plain problem's."""
+    from ngmpc_jax.config import replace
+    from tuning.schedule import make_schedule, split_distances
+
+    cfg = _cfg(*SHORT, "experiment.distances_mm=[40.0, 80.0, 120.0, 160.0]")
+    plain = make_problem(cfg)
+    one = make_schedule(cfg, 1)
+    a = float(plain.loss(plain.theta0(), plain.data())[0])
+    b = float(one.loss(one.theta0(), one.data())[0])
+    assert a == pytest.approx(b, rel=1e-12)
+
+    sched = make_schedule(cfg, 2)
+    assert split_distances([160, 40, 120, 80], 2) == [[40.0, 80.0], [120.0, 160.0]]
+    theta = sched.theta0()
+    theta[sched.names[1]] = {k: v + 0.3 for k, v in theta[sched.names[1]].items()}
+    assert flatten(theta).size == 16
+    loss, terms = jax.jit(sched.loss)(theta, sched.data())
+    ref = []
+    for name, group in zip(sched.names, ([40.0, 80.0], [120.0, 160.0])):
+        p = make_problem(replace(cfg, {"experiment.distances_mm": group}))
+        ref.append(float(p.loss(theta[name], p.data())[0]))
+    assert float(loss) == pytest.approx(0.5 * ref[0] + 0.5 * ref[1], rel=1e-12)
+    assert ref[0] != pytest.approx(ref[1], rel=1e-6)
+    with pytest.raises(ng.ConfigError, match="divisible"):
+        split_distances([1.0, 2.0, 3.0], 2)

@@ -84,22 +84,38 @@ class CMAES:
         self.D = np.sqrt(np.maximum(d2, 1e-300))
 
 
+def _leaves(tree, path=()):
+    """``(path, leaf)`` of a (nested) theta dict, in the dicts' key order."""
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from _leaves(v, path + (k,))
+    else:
+        yield path, tree
+
+
 def flatten(theta: dict) -> np.ndarray:
-    """A theta dict (no leading axis) as one vector, in the dict's key order."""
-    return np.concatenate([np.atleast_1d(np.asarray(theta[k], np.float64)).ravel() for k in theta])
+    """A theta dict (no leading axis; dicts may nest, as a gain schedule's do) as one vector, in
+    the dicts' key order."""
+    return np.concatenate([np.atleast_1d(np.asarray(v, np.float64)).ravel() for _, v in _leaves(theta)])
 
 
 def unflatten(X: np.ndarray, like: dict) -> dict:
     """``(..., n)`` vectors back into a theta dict shaped like ``like`` (with the leading axes of ``X``)."""
     X = np.asarray(X, np.float64)
     lead = X.shape[:-1]
-    out, i = {}, 0
-    for k, v in like.items():
-        shape = np.shape(v)
+    i = 0
+
+    def build(tree):
+        nonlocal i
+        if isinstance(tree, dict):
+            return {k: build(v) for k, v in tree.items()}
+        shape = np.shape(tree)
         size = int(np.prod(shape)) if shape else 1
-        out[k] = jnp.asarray(X[..., i:i + size].reshape(lead + shape))
+        out = jnp.asarray(X[..., i:i + size].reshape(lead + shape))
         i += size
-    return out
+        return out
+
+    return build(like)
 
 
 def uniform_explorer(theta0: dict, poles_key: str = "poles") -> Callable:
@@ -109,7 +125,7 @@ def uniform_explorer(theta0: dict, poles_key: str = "poles") -> Callable:
     its bounds (log-uniform for the log-scaled ones); the observer poles' softmax logits are
     ``N(0, 1.5^2)``, which spreads sorted, distinct poles over their interval.
     """
-    sizes = [(k, int(np.size(v))) for k, v in theta0.items()]
+    sizes = [(path[-1], int(np.size(v))) for path, v in _leaves(theta0)]
 
     def draw(rng, n):
         cols = []
@@ -234,8 +250,8 @@ def population_search(loss: Callable, certified: Callable, theta0: dict, data, *
                             len(history), compile_s, time.perf_counter() - t0, run)
 
 
-def _first(theta: dict) -> dict:
-    return {k: np.asarray(v) for k, v in theta.items()}
+def _first(theta):
+    return {k: _first(v) for k, v in theta.items()} if isinstance(theta, dict) else np.asarray(theta)
 
 
 def _insert(top: list, f: float, x: np.ndarray, keep: int) -> None:
