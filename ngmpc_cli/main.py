@@ -117,7 +117,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
 
-    p = sub.add_parser("identify", help="identify ARX(3) on the physics plant as the paper did (section 3)")
+    p = sub.add_parser("identify", help="identify ARX(3) from a measured log (--data), or on the physics plant as the "
+                                        "paper did (section 3)")
     _add_common(p)
     _add_out(p, "writes identified.toml, identification.json, identification.csv, identification.png")
     p.add_argument("--samples", type=int, default=2000,
@@ -125,6 +126,12 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the step sequence, in [0, 2^32)")
     p.add_argument("--nb", type=int, default=1, help="numerator terms (default 1: the form of eq. 1)")
     p.add_argument("--nk", type=int, default=3, help="input delay in samples (default 3: the form of eq. 1)")
+    p.add_argument("--data", metavar="LOG.csv", help="identify from this open-loop log measured on the rig (a CSV with "
+                   "time, input and output columns) instead of exciting the physics plant")
+    p.add_argument("--columns", default="time_s,u_pwm,y_mm", metavar="TIME,INPUT,OUTPUT",
+                   help="the log's column names (default time_s,u_pwm,y_mm)")
+    p.add_argument("--train", type=float, default=0.7,
+                   help="share of the log fitted; the rest validates (default 0.7, in [0.3, 0.9])")
 
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
@@ -263,6 +270,9 @@ def _cmd_reproduce(args, cfg) -> None:
 def _cmd_identify(args, cfg) -> None:
     import dataclasses
 
+    if args.data is not None:
+        return _cmd_identify_log(args, cfg)
+
     from ngmpc_jax.identification import Excitation, identified_config, identify, summary_line, write_outputs
     from ngmpc_jax.io import atomic_dir
     from ngmpc_jax.scenarios import simulated_plant
@@ -275,6 +285,20 @@ def _cmd_identify(args, cfg) -> None:
     with atomic_dir(args.out) as tmp:
         write_outputs(tmp, cfg, idf, seed=args.seed, samples=args.samples)
     print(summary_line(idf, args.out, nb=args.nb, nk=args.nk, samples=args.samples))
+
+
+def _cmd_identify_log(args, cfg) -> None:
+    from ngmpc_jax import rig_log
+    from ngmpc_jax.io import atomic_dir
+
+    t, u, y = rig_log.read_log(args.data, tuple(c.strip() for c in args.columns.split(",")))
+    idf = rig_log.identify_log(t, u, y, nb=args.nb, nk=args.nk, train=args.train, stroke_mm=cfg.plant.stroke_mm)
+    rig_log.identified_config(cfg, idf)  # a valid design, or ConfigError before writing
+    for w in idf.warnings:
+        print(f"ngmpc identify: warning: {w}", file=sys.stderr)
+    with atomic_dir(args.out) as tmp:
+        rig_log.write_outputs(tmp, cfg, idf, args.data)
+    print(rig_log.summary_line(idf, args.out))
 
 
 _COMMANDS = {"identify": _cmd_identify, "design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
