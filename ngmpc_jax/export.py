@@ -27,9 +27,10 @@ from .design import Params, make_design, static_from_config
 from .gainfile import SCHEMA, counts_of
 from .model import plant_from_config
 from .qp import default_iterations
+from .qp_bound import iteration_bound
 
 __all__ = ["gain_document", "test_vector_schedule", "record_test_vectors", "TEST_VECTOR_SAMPLES", "write_bundle",
-           "summary_line"]
+           "summary_line", "MATLAB_FILES"]
 
 TEST_VECTOR_SAMPLES = 1600
 
@@ -150,12 +151,18 @@ def gain_document(cfg: Config, params: Params, *, force: bool = False, montecarl
         "test_vectors": {"r_mm": _l(r_mm), "y_mm": _l(ys), "u_pwm": _l(us), "status": [int(s) for s in status]},
     }
     doc["test_vectors"].update(counts_of(doc))
+    doc["mpc"]["qp"]["iteration_bound"] = iteration_bound(doc)
     return doc
 
 
+MATLAB_FILES = ("ngmpc_init.m", "ngmpc_step.m", "ngmpc_check.m")   # package data (ngmpc_jax/matlab/)
+
+
 def write_bundle(folder, doc: dict, text: str) -> None:
-    """The files of ``ngmpc export``: ``gains.json`` (``text``), the C controller and its generated
-    numbers, and ``ngmpc_gains.m``."""
+    """The files of ``ngmpc export``: ``gains.json`` (``text``), the C controller, its generated
+    numbers, the valve mapping and the test harness (``main.c``, ``Makefile``,
+    ``ngmpc_test_vectors.h``), ``ngmpc_gains.m`` and the MATLAB/Octave controller."""
+    from importlib import resources
     from pathlib import Path
 
     from .codegen import c_files, matlab_script
@@ -165,15 +172,21 @@ def write_bundle(folder, doc: dict, text: str) -> None:
     for name, body in c_files(doc).items():
         (folder / name).write_text(body)
     (folder / "ngmpc_gains.m").write_text(matlab_script(doc))
+    for name in MATLAB_FILES:
+        (folder / name).write_text(resources.files("ngmpc_jax").joinpath("matlab", name).read_text())
 
 
 def summary_line(doc: dict, out_dir: str, *, signed: bool) -> str:
     c, tv = doc["certification"], doc["test_vectors"]
     mc = ("" if c["montecarlo_failure_rate"] is None else
           f"; Monte Carlo failure rate {100 * c['montecarlo_failure_rate']:.2f} % over {c['montecarlo_scenarios']} scenarios")
+    ib = doc["mpc"]["qp"].get("iteration_bound")
+    qp = ("" if ib is None or doc["mpc"]["n_constrained"] == 1 else
+          f"; QP at most {ib['value']} iterations measured (limit {doc['mpc']['qp']['max_iterations']})")
     return (f"exported {'certified' if c['certified'] else 'UNCERTIFIED (--force)'} gains (spectral radius "
             f"{c['spectral_radius']:.4f}, k_nl(e_max) {c['k_nl_at_e_max']:.3f} vs bound {c['knl_stability_bound']:.3f}"
             f"{mc}; {len(tv['u_pwm'])} test samples: {tv['saturated_samples']} at a limit, "
-            f"{tv['constrained_samples']} constrained, {tv['fault_samples']} sensor faults)"
+            f"{tv['constrained_samples']} constrained, {tv['fault_samples']} sensor faults{qp})"
             f"{', signed' if signed else ''} to {out_dir}/: gains.json (sha256 {doc['sha256'][:12]}...), "
-            "ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_gains.m")
+            "ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_valves.h/.c, the harness (main.c, Makefile, "
+            "ngmpc_test_vectors.h: make test), ngmpc_gains.m, ngmpc_init.m, ngmpc_step.m, ngmpc_check.m")

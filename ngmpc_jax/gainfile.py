@@ -74,7 +74,7 @@ KEYS = {
     "test_vectors": {"r_mm", "y_mm", "u_pwm", "status", "saturated_samples", "constrained_samples", "fault_samples",
                      "clamped_samples"},
 }
-OPTIONAL = {"": {"signature"}}
+OPTIONAL = {"": {"signature"}, "mpc.qp": {"iteration_bound"}}  # iteration_bound: written since 0.1 (issue 20)
 SIGNATURE_KEYS = {"algorithm", "key_id", "value"}
 
 # Schema /1 (read only: written by ngmpc-jax before the exact QP and the input checks).

@@ -84,7 +84,8 @@ class RealtimeController:
       active-set search of :mod:`ngmpc_jax.dual_qp`. ``qp`` (a dict of those arrays and
       ``max_iterations``) gives the numbers; by default they are computed from ``gains``.
 
-    After each step, ``status`` holds the sample's status bits.
+    After each step, ``status`` holds the sample's status bits and ``qp_iterations`` the
+    dual search's iterations (``solver="dual"``; 0 otherwise), as the C's state does.
     """
 
     def __init__(self, gains: Mapping[str, object], *, k: float, e_max: float, u_min: float = -PWM_LIMIT,
@@ -122,6 +123,7 @@ class RealtimeController:
             qp["max_iterations"] = dual_qp.default_iterations(self.m, self.L0.size, self.has_rate_limits)
         self._qp = {key: (np.asarray(v, np.float64) if key != "max_iterations" else int(v)) for key, v in qp.items()}
         self.status = 0
+        self.qp_iterations = 0
         self.reset()
 
     @classmethod
@@ -169,7 +171,7 @@ class RealtimeController:
         q = self._qp
         z_u = -(q["Kz"] @ xs)
         l, h = self._bounds()
-        z, slots, _, done, _ = dual_qp.solve(q, z_u, l, h, q["max_iterations"])
+        z, slots, _, done, self.qp_iterations = dual_qp.solve(q, z_u, l, h, q["max_iterations"])
         if np.any(slots >= 0):
             self.qp_solves += 1
         return float(q["c"] @ z), not done
@@ -178,6 +180,7 @@ class RealtimeController:
         """Measurement ``y(k)`` and reference ``r`` in mm -> valve command ``u(k)`` in PWM counts."""
         y, r = float(y_mm), float(r_mm)
         status = 0
+        self.qp_iterations = 0
         if math.isfinite(r):
             r_c = min(max(r, self.r_min), self.r_max)
         else:
@@ -257,12 +260,19 @@ def valve_duties(u_pwm: float, u_max: float = PWM_LIMIT) -> tuple[int, int]:
     """Map ``u`` in PWM counts to the two valves' 8-bit duties ``(valve1, valve2)``.
 
     ``u > 0`` extends through valve 1, ``u < 0`` retracts through valve 2 (the
-    paper's section 2); the other valve is off. ``|u|`` is rounded to the
-    nearest count and limited to ``[0, 255]``.
+    paper's section 2); the other valve is off. ``|u| * 255 / u_max`` is limited to
+    ``[0, 255]`` and rounded to the nearest count (ties to even).
+
+    Raises ValueError for a non-finite ``u_pwm`` or an ``u_max`` that is not finite and
+    positive; the C's ``ngmpc_valve_duties`` (``ngmpc_valves.c``) returns
+    ``NGMPC_VALVES_INVALID`` with both valves off for the same inputs.
     """
+    u_pwm, u_max = float(u_pwm), float(u_max)
     if not math.isfinite(u_pwm):
         raise ValueError(f"u_pwm must be finite, got {u_pwm}")
-    duty = int(min(PWM_LIMIT, max(0, round(abs(u_pwm) * PWM_LIMIT / u_max))))
+    if not (math.isfinite(u_max) and u_max > 0):
+        raise ValueError(f"u_max must be finite and > 0, got {u_max}")
+    duty = int(round(min(PWM_LIMIT, abs(u_pwm) * PWM_LIMIT / u_max)))  # |u| * 255 may overflow to inf: 255
     return (duty, 0) if u_pwm > 0 else (0, duty)
 
 

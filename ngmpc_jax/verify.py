@@ -131,6 +131,29 @@ def check_document(doc, text: str | None = None, *, key: bytes | None = None) ->
     if doc["certification"]["certified"] is not True:
         raise GainFileError("certification.certified is false (exported with --force): not for the rig")
     _check_replay(doc, p)
+    if schema == SCHEMA and "iteration_bound" in doc["mpc"]["qp"]:
+        _check_iteration_bound(doc, p)
+
+
+def _check_iteration_bound(doc: dict, p: dict) -> None:
+    """``mpc.qp.iteration_bound``, recomputed (:mod:`ngmpc_jax.qp_bound`); at most ``max_iterations``."""
+    from . import qp_bound
+
+    b = doc["mpc"]["qp"]["iteration_bound"]
+    if not isinstance(b, dict) or set(b) != qp_bound.KEYS:
+        raise GainFileError(f"mpc.qp.iteration_bound must be an object of {', '.join(sorted(qp_bound.KEYS))}")
+    for k_ in sorted(qp_bound.KEYS - {"method"}):
+        _rule(isinstance(b[k_], int) and not isinstance(b[k_], bool) and b[k_] >= 0, f"mpc.qp.iteration_bound.{k_}",
+              "an integer >= 0", b[k_])
+    _rule(b["stress_samples"] == 0 if p["m"] == 1 else 1000 <= b["stress_samples"] <= 100_000,
+          "mpc.qp.iteration_bound.stress_samples", "0 for n_constrained = 1, else in [1000, 100000]",
+          b["stress_samples"])
+    _rule(b["value"] <= p["max_iterations"], "mpc.qp.max_iterations",
+          f">= mpc.qp.iteration_bound.value ({b['value']})", p["max_iterations"])
+    got = qp_bound.iteration_bound(doc, b["stress_samples"])
+    for k_ in ("value", "test_vectors_max", "stress_max", "stress_cut"):
+        if got[k_] != b[k_]:
+            raise GainFileError(f"mpc.qp.iteration_bound.{k_} is {b[k_]}, recomputed {got[k_]}")
 
 
 def _check_signature(doc: dict, key: bytes | None) -> None:

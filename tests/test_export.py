@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import ngmpc_jax as ng
-from ngmpc_jax.codegen import c_files, matlab_script
+from ngmpc_jax.codegen import SINGLE_TOLERANCE, c_files, matlab_script
 from ngmpc_jax.config import ConfigError, load_config
 from ngmpc_jax.export import gain_document, record_test_vectors
 from ngmpc_jax.gainfile import (GainFileError, check_document, controller_from_document, dumps, load, loads,
@@ -32,7 +32,7 @@ CASES = {
     "m3_rate": ["mpc.n_constrained=3", "mpc.du_min=-40.0", "mpc.du_max=40.0"],
     "m9_small_alpha": ["mpc.n_constrained=9", "mpc.alpha=0.02", "mpc.du_min=-60.0", "mpc.du_max=90.0"],
 }
-FLOAT_TOL = 0.05   # PWM counts: the float build against the double test vectors (docs/gain-file.md)
+FLOAT_TOL = SINGLE_TOLERANCE   # PWM counts: the float build against the double test vectors (docs/gain-file.md)
 
 
 def _write_bundle(d, doc, text):
