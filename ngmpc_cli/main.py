@@ -101,7 +101,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
     _add_common(p)
-    _add_out(p, "write gains.json, ngmpc_controller.h/.c, ngmpc_gains.h/.inc and ngmpc_gains.m")
+    _add_out(p, "write gains.json, the C controller (ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_valves.h/.c), its "
+             "test harness (main.c, Makefile, ngmpc_test_vectors.h) and the MATLAB/Octave controller (ngmpc_gains.m, "
+             "ngmpc_init.m, ngmpc_step.m, ngmpc_check.m)")
     p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false "
                    "(to replace an output folder, see --overwrite)")
     p.add_argument("--montecarlo", type=int, default=0, metavar="N",
@@ -129,6 +131,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
     p.add_argument("--key", metavar="KEY", help="require a valid HMAC-SHA256 signature under the key in this file")
+
+    from .run_loop import add_parser as add_run_loop
+
+    add_run_loop(sub, _add_out)
     return parser
 
 
@@ -359,6 +365,10 @@ def _run(args) -> int:
     """The command after parsing: checks, then the work; the exit code."""
     if args.command == "verify":  # a gain file, not a config; NumPy and piqp only
         return _run_verify(args.file, args.key)
+    if args.command == "run-loop":  # a gain file, not a config
+        from .run_loop import run
+
+        return run(args)
     from ngmpc_jax.hostdevices import use_host_devices
 
     use_host_devices()

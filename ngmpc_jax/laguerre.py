@@ -11,8 +11,7 @@ vector ``eta`` of ``N`` entries.
 
 from __future__ import annotations
 
-from . import _x64  # noqa: F401  (float64 on)
-
+# No JAX at import: ngmpc verify (design_np) calls lagd with xp=np in a process without JAX.
 __all__ = ["lagd", "laguerre_sequence"]
 
 
@@ -27,6 +26,7 @@ def _powers(x, n, xp):
 def lagd(alpha, N: int, xp=None):
     """Return ``(Al, L0)``: the ``(N, N)`` Laguerre matrix and ``L(0)`` of shape ``(N,)``."""
     if xp is None:
+        from . import _x64  # noqa: F401, PLC0415  (float64 on)
         import jax.numpy as xp  # noqa: PLC0415
     alpha = xp.asarray(alpha)
     beta = 1.0 - alpha * alpha
@@ -44,6 +44,7 @@ def lagd(alpha, N: int, xp=None):
 def laguerre_sequence(Al, L0, length: int, xp=None):
     """``[L(0), L(1), ..., L(length-1)]`` stacked as ``(length, N)``."""
     if xp is None:
+        from . import _x64  # noqa: F401, PLC0415  (float64 on)
         import jax.numpy as xp  # noqa: PLC0415
     out = [L0]
     for _ in range(length - 1):
