@@ -44,6 +44,7 @@ from .schema import (CONFIG_MAX_BYTES, DELAY_MAX, DISTANCES_MAX, DISTRIBUTIONS, 
                      PFCOConfig, PhysicsPlantConfig, PIConfig, PlantConfig, SafetyConfig, TuningConfig, TuningWeights,
                      default_of, meta, nominal, view)
 from .toml_io import apply_overrides, config_to_dict, config_to_toml, load_config, replace
+from .toml_text import compact_toml, config_like_source
 
 __all__ = [
     "ConfigError",
@@ -73,6 +74,8 @@ __all__ = [
     "plant_warnings",
     # added with the package
     "config_to_toml",
+    "config_like_source",
+    "compact_toml",
     "replace",
     "nominal",
     "meta",

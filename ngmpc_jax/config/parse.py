@@ -207,9 +207,18 @@ def parse_config(raw: dict, source: str = "<dict>") -> Config:
 
 
 def plant_warnings(cfg: Config) -> list[str]:
-    """One-line warnings about an accepted config: a plant pole on or outside the unit circle."""
+    """One-line warnings about an accepted config: a plant pole on or outside the unit circle; a
+    supply pressure other than the default on the ARX plant, which does not use it."""
+    from .schema import PlantConfig, default_of
+
+    out = []
     rho = spectral_radius(cfg.plant)
     if rho >= 1.0:
-        return [f"plant.Ap has a pole with |p| = {rho:.6g} >= 1: the open-loop plant is not stable (an integrating "
-                "plant's identified model can be marginal; check plant.Ap)"]
-    return []
+        out.append(f"plant.Ap has a pole with |p| = {rho:.6g} >= 1: the open-loop plant is not stable (an integrating "
+                   "plant's identified model can be marginal; check plant.Ap)")
+    p_s = cfg.plant.supply_pressure_MPa
+    if cfg.plant.kind == "arx" and p_s != default_of(PlantConfig, "supply_pressure_MPa"):
+        out.append(f"plant.supply_pressure_MPa = {p_s:g} has no effect on the ARX plant (plant.kind = 'arx'; the "
+                   "identified model holds at the pressure it was identified at): it sets the physics plant's supply; "
+                   "on the ARX plant a supply change is perturbations.gain")
+    return out

@@ -71,7 +71,7 @@ class PlantConfig:
     Bp: tuple[float, ...] = field(metadata=meta(**_ABS, doc="input vector of eq. (1), n entries"))
     Cp: tuple[float, ...] = field(metadata=meta(**_ABS, doc="output vector of eq. (1), n entries"))
     Ts: float = field(default=0.01, metadata=meta("> 0", "s", "sample time", show_unit=True))
-    supply_pressure_MPa: float = field(default=0.6, metadata=meta("> 0", "MPa", "supply pressure (gauge)"))
+    supply_pressure_MPa: float = field(default=0.6, metadata=meta("> 0", "MPa", "supply pressure (gauge) of the physics plant (plant.kind = 'physics'); no effect on the ARX plant, whose model holds at the pressure it was identified at (perturbations.gain models a change there; a warning says so)"))
     stroke_mm: float = field(default=200.0, metadata=meta("> 0", "mm", "cylinder stroke", show_unit=True))
     kind: str = field(default="arx", metadata=meta(("arx", "physics"), "", "the simulated plant: the identified "
                                                    "model (Ap, Bp, Cp) or the physics model of [physics_plant]"))
