@@ -33,7 +33,8 @@ from .limits import PWM_LIMIT
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
 __all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "estimated_initial_response",
-           "nrmse_fit", "Identified", "identify", "identified_config", "write_outputs", "summary_line"]
+           "nrmse_fit", "Identified", "identify", "identified_config", "dropped_families", "write_outputs",
+           "summary_line"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,14 +192,28 @@ def identify(pp: PhysicsPlant, ex: Excitation = Excitation(), nb: int = 1, nk: i
 # ---------------------------------------------------------------------------------------------
 
 
-def identified_config(cfg, idf: Identified):
-    """``cfg`` with ``[plant]`` replaced by the identified model (``kind = "physics"``): it must make
-    a valid design (ConfigError otherwise)."""
-    from .config import ConfigError, replace
+def dropped_families(cfg) -> list[str]:
+    """The perturbation families of ``cfg`` that act on the ARX plant only, which
+    :func:`identified_config` leaves out (the identified config simulates the physics plant)."""
+    from .config import LINEAR_ONLY_FAMILIES, config_to_dict
 
+    if cfg.plant.kind == "physics":
+        return []
+    return [k for k in LINEAR_ONLY_FAMILIES if k in config_to_dict(cfg).get("perturbations", {})]
+
+
+def identified_config(cfg, idf: Identified):
+    """``cfg`` with ``[plant]`` replaced by the identified model (``kind = "physics"``), less the
+    perturbation families that act on the ARX plant only (:func:`dropped_families`: from an ARX
+    config such as configs/paper.toml); it must make a valid design (ConfigError otherwise)."""
+    from .config import ConfigError, config_to_dict, parse_config
+
+    raw = config_to_dict(cfg)
+    raw["plant"].update(Ap=idf.Ap.tolist(), Bp=idf.Bp.tolist(), Cp=idf.Cp.tolist(), kind="physics")
+    for k in dropped_families(cfg):
+        del raw["perturbations"][k]
     try:
-        return replace(cfg, {"plant.Ap": idf.Ap.tolist(), "plant.Bp": idf.Bp.tolist(), "plant.Cp": idf.Cp.tolist(),
-                             "plant.kind": "physics"})
+        return parse_config(raw, cfg.source)
     except ConfigError as exc:
         raise ConfigError(f"the identified model is not usable: {exc}") from None
 
@@ -207,23 +222,23 @@ def write_outputs(folder, cfg, idf: Identified, *, seed: int, samples: int) -> N
     """``identified.toml``, ``identification.json``, ``identification.csv``, ``identification.png``."""
     from pathlib import Path
 
-    import tomli_w
-
-    from .config import config_to_dict
+    from .config import config_like_source
     from .io import write_json
     from .plotting import plot_identification
 
     folder = Path(folder)
     summary = {**idf.summary(), "config": cfg.source, "seed": seed}
-    raw = config_to_dict(identified_config(cfg, idf))
     header = (f"# ARX(3) identified by `ngmpc identify {cfg.source}` (seed {seed}, {samples} samples):\n"
               f"# fit {idf.fit_pct:.2f} % (NRMSE of the simulated model, initial state estimated; from rest "
               f"{idf.fit_pct_zero_ic:.2f} %), dominant pole {summary['dominant_pole']:.5f}.\n"
               "# [plant] is the identified model (the controller's design model); plant.kind = 'physics' simulates\n"
               "# the physics plant of [physics_plant] in closed loop.\n")
-    (folder / "identified.toml").write_text(header + tomli_w.dumps(raw))
+    gone = dropped_families(cfg)
+    if gone:
+        header += (f"# Left out of [perturbations] (they act on the ARX plant only): {', '.join(gone)}.\n")
+    (folder / "identified.toml").write_text(config_like_source(identified_config(cfg, idf), header))
     write_json(folder / "identification.json", summary)
-    rows = ["k,t_s,u_pwm,y_mm,y_sim_mm"] + [f"{k},{k * cfg.plant.Ts:.6g},{u!r},{y!r},{ys!r}" for k, (u, y, ys) in
+    rows = ["k,time_s,u_pwm,y_mm,y_sim_mm"] + [f"{k},{k * cfg.plant.Ts:.6g},{u!r},{y!r},{ys!r}" for k, (u, y, ys) in
                                            enumerate(zip(idf.u.tolist(), idf.y.tolist(), idf.y_sim.tolist()))]
     (folder / "identification.csv").write_text("\n".join(rows) + "\n")
     plot_identification(folder / "identification.png", cfg.plant.Ts, idf.u, idf.y, idf.y_sim,

@@ -2,6 +2,7 @@
 hunting metric and the physics plant's config checks."""
 
 import json
+import tomllib
 
 import jax
 import jax.flatten_util
@@ -189,6 +190,23 @@ def test_tuning_duration_is_checked():
         load_config(PHYSICS, ["tuning.duration_s=0.5"])
     with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s"):
         load_config(PHYSICS, ["tuning.duration_s=30.0"])
+
+
+def test_identify_accepts_the_arx_paper_config(capsys, tmp_path):
+    """identify's help points at configs/paper.toml: the ARX-only perturbation families are left out
+    of identified.toml (it simulates the physics plant), and said so."""
+    from ngmpc_jax.config import LINEAR_ONLY_FAMILIES
+
+    out = tmp_path / "ident"
+    rc = main(["identify", str(PAPER), "--out", str(out), "--samples", "400"])
+    assert rc == 0, capsys.readouterr().err
+    cfg = load_config(out / "identified.toml")
+    assert cfg.plant.kind == "physics"
+    raw = tomllib.loads((out / "identified.toml").read_text())
+    assert not set(raw.get("perturbations", {})) & set(LINEAR_ONLY_FAMILIES)
+    assert "Left out of [perturbations]" in (out / "identified.toml").read_text()
+    head = (out / "identification.csv").read_text().splitlines()[0]
+    assert head == "k,time_s,u_pwm,y_mm,y_sim_mm"
 
 
 def test_reproduce_paper_on_the_physics_plant(capsys, tmp_path):
