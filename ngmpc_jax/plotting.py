@@ -47,19 +47,38 @@ def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> Non
     _finish_step_figure(fig, ax_y, ax_u, path, title)
 
 
-def plot_histograms(path, metrics: dict, names, title: str) -> None:
-    """One histogram per metric (all scenario-distance pairs with finite values)."""
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3))
-    for ax, name in zip(np.atleast_1d(axes), names):
-        x = np.asarray(metrics[name]).ravel()
-        x = x[np.isfinite(x)]
-        if x.size and np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
-            # (nearly) one value, e.g. max |u| = 255 everywhere: one bar, not 50 bins inside round-off
-            ax.hist(x, bins=1, range=(float(x[0]) - 0.5, float(x[0]) + 0.5), color="tab:blue", alpha=0.8)
-        else:
-            ax.hist(x, bins=50, color="tab:blue", alpha=0.8)
+def plot_histograms(path, metrics: dict, names, title: str, distances=None) -> None:
+    """One panel per metric, one histogram per distance (``metrics[name]`` is ``(n, n_distances)``),
+    over the scenarios with finite values. A metric with one value everywhere (max |u| = 255 when
+    every move saturates) is said in words, not drawn as a bar inside round-off."""
+    names = list(names)
+    cols = 3
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.1 * rows), squeeze=False)
+    first = np.asarray(metrics[names[0]])
+    n_dist = first.shape[1] if first.ndim == 2 else 1
+    labels = [f"{d:g} mm" for d in distances] if distances is not None else [f"distance {j}" for j in range(n_dist)]
+    for ax, name in zip(axes.ravel(), names):
+        X = np.asarray(metrics[name], np.float64).reshape(-1, n_dist)
+        fin = X[np.isfinite(X)]
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
+        if fin.size and np.ptp(fin) <= 1e-9 * max(1.0, float(np.max(np.abs(fin)))):
+            ax.text(0.5, 0.5, f"{float(fin[0]):g} in all {fin.size}\n(scenario, distance) pairs"
+                    + ("" if fin.size == X.size else f"\n({X.size - fin.size} not finite)"), ha="center", va="center",
+                    transform=ax.transAxes, fontsize=11)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
+        bins = np.histogram_bin_edges(fin, bins=40) if fin.size else 10
+        for j in range(n_dist):
+            x = X[:, j][np.isfinite(X[:, j])]
+            ax.hist(x, bins=bins, histtype="step", lw=1.3, color=f"C{j}", label=labels[j])
+        ax.ticklabel_format(axis="x", useOffset=False)
+        ax.set_ylabel("scenarios")
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -89,14 +108,28 @@ def plot_envelope(path, envelope: dict, title: str,
     plt.close(fig)
 
 
-def plot_failures(path, failures: dict, n: int, title: str) -> None:
-    fig, ax = plt.subplots(figsize=(6, 3))
+def plot_failures(path, failures: dict, n: int, title: str, failed: int | None = None) -> None:
+    """Scenarios failing for each reason; ``failed`` (the scenarios failing for any reason) is the
+    first bar. A scenario can fail for several reasons, so the reasons can add up to more."""
+    fig, ax = plt.subplots(figsize=(7, 3.4))
     names = list(failures)
-    ax.bar(names, [failures[k] for k in names], color="tab:red")
-    ax.set_ylabel(f"scenarios (of {n})")
+    counts = [failures[k] for k in names]
+    if failed is None:
+        failed = max(counts, default=0)
+    if failed == 0 and not any(counts):
+        ax.text(0.5, 0.5, f"no failures in {n} scenarios", ha="center", va="center", transform=ax.transAxes,
+                fontsize=13)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    else:
+        ax.bar(["any reason"] + names, [failed] + counts, color=["tab:gray"] + ["tab:red"] * len(names))
+        ax.set_ylabel(f"scenarios (of {n})")
+        ax.tick_params(axis="x", labelsize=8, rotation=15)
+        ax.grid(alpha=0.3, axis="y")
+        ax.set_ylim(0, 1.4 * max([failed] + counts))   # room for the note above the bars
+        ax.text(0.99, 0.95, "a scenario can fail for several reasons:\nthe reasons can add up to more than 'any reason'",
+                ha="right", va="top", transform=ax.transAxes, fontsize=8)
     ax.set_title(title)
-    ax.tick_params(axis="x", labelsize=8)
-    ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -13,6 +13,8 @@ import pytest
 from ngmpc_jax.config import (compact_toml, config_like_source, config_to_dict, load_config, parse_config,
                               plant_warnings, replace)
 
+from ngmpc_jax.metrics import FAILURE_REASONS, METRIC_NAMES
+
 from .conftest import PAPER
 
 
@@ -61,3 +63,91 @@ def test_supply_pressure_on_the_arx_plant_is_warned_about(paper_cfg):
     assert plant_warnings(paper_cfg) == []
     w = plant_warnings(replace(paper_cfg, {"plant.supply_pressure_MPa": 0.4}))
     assert len(w) == 1 and "plant.supply_pressure_MPa" in w[0] and "no effect on the ARX plant" in w[0]
+
+
+# ----------------------------------------------------------------------------------------
+# Monte Carlo: per-distance percentiles, float32 noise, the CSV's columns
+# ----------------------------------------------------------------------------------------
+
+
+def _fake_result(kind="arx", dtype="float32", n=40, seed=3):
+    from ngmpc_jax.config import LINEAR_ONLY_FAMILIES, PHYSICS_ONLY_FAMILIES
+    from ngmpc_jax.scenarios import ScenarioSet
+    from tuning.montecarlo import MonteCarloResult
+
+    rng = np.random.default_rng(seed)
+    dist = np.array([50.0, 100.0, 150.0])
+    metrics = {m: rng.uniform(0, 10, (n, 3)).astype(np.float32).astype(np.float64) for m in METRIC_NAMES}
+    metrics["settling_time_s"][0, 1] = np.nan
+    fams = list(LINEAR_ONLY_FAMILIES)[:2] + list(PHYSICS_ONLY_FAMILIES)[:1] + ["delay"]
+    scen = ScenarioSet(0, n, {f: rng.uniform(size=n) for f in fams}, rng.uniform(0.9, 0.99, n))
+    reasons = {r: np.zeros(n, bool) for r in FAILURE_REASONS}
+    reasons["overshoot"][:3] = True
+    reasons["hunting"][2:5] = True
+    return MonteCarloResult(scen, dist, metrics, reasons, {}, 1.0, 1, 100, dtype, kind), fams
+
+
+def test_summary_percentiles_per_distance_against_numpy():
+    from tuning.montecarlo import summarise
+
+    res, _ = _fake_result()
+    s = summarise(res, controller="ng-cmpc", config="x", package_version="0")
+    x = res.metrics["settling_time_s"]
+    for j, d in enumerate(("50", "100", "150")):
+        col = x[:, j][np.isfinite(x[:, j])]
+        got = s["metrics_by_distance"][d]["settling_time_s"]
+        assert got["n"] == col.size
+        for q in (5, 50, 95):
+            assert got[f"p{q}"] == pytest.approx(np.percentile(col, q), rel=1e-5)   # 6 significant digits
+    pooled = x[np.isfinite(x)]
+    assert s["metrics"]["settling_time_s"]["p50"] == pytest.approx(np.median(pooled), rel=1e-5)
+    assert s["failures"]["overshoot"] == 3 and s["failures"]["hunting"] == 3
+    assert s["failure_rate"] == pytest.approx(5 / 40)   # 5 scenarios failed, 6 reasons
+
+
+def test_float32_values_are_written_without_noise():
+    from tuning.montecarlo import shown
+
+    v = float(np.float32(0.45))
+    assert v == 0.44999998807907104
+    assert shown(v, "float32") == 0.45 and repr(shown(v, "float32")) == "0.45"
+    assert shown(float(np.float32(97 * np.float32(0.01))), "float32") == 0.97
+    assert shown(v, "float64") == v
+    assert shown(float("nan"), "float32") != shown(float("nan"), "float32")   # still NaN
+
+
+@pytest.mark.parametrize("kind", ["arx", "physics"])
+def test_scenarios_csv_has_only_the_families_that_act_on_the_plant(kind):
+    import csv
+    import io
+
+    from ngmpc_jax.config import LINEAR_ONLY_FAMILIES, PHYSICS_ONLY_FAMILIES
+    from tuning.montecarlo import scenarios_csv
+
+    res, fams = _fake_result(kind)
+    rows = list(csv.reader(io.StringIO(scenarios_csv(res))))
+    head = rows[0]
+    idle = LINEAR_ONLY_FAMILIES if kind == "physics" else PHYSICS_ONLY_FAMILIES
+    assert "delay" in head and not any(f in head for f in idle)
+    assert ("plant_max_pole" in head) == (kind == "arx")
+    assert len(rows) == res.scenarios.n + 1 and all(len(r) == len(head) for r in rows)
+    i = head.index("settling_time_s@150")
+    assert float(rows[2][i]) == pytest.approx(res.metrics["settling_time_s"][1, 2], rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------
+# Plots: edge cases draw something readable (the images were looked at for issue 20)
+# ----------------------------------------------------------------------------------------
+
+
+def test_plots_edge_cases(tmp_path):
+    from ngmpc_jax.plotting import plot_failures, plot_histograms
+
+    res, _ = _fake_result()
+    m = dict(res.metrics)
+    m["max_abs_u_pwm"] = np.full_like(m["max_abs_u_pwm"], 255.0)
+    plot_histograms(tmp_path / "h.png", m, METRIC_NAMES, "t", distances=res.distances_mm)
+    plot_failures(tmp_path / "f0.png", {r: 0 for r in FAILURE_REASONS}, 40, "none")
+    plot_failures(tmp_path / "f1.png", {r: int(res.reasons[r].sum()) for r in FAILURE_REASONS}, 40, "some", failed=5)
+    for f in ("h", "f0", "f1"):
+        assert (tmp_path / f"{f}.png").stat().st_size > 5000

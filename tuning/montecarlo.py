@@ -8,7 +8,9 @@ at the end), ``overshoot`` (above ``montecarlo.overshoot_limit_pct``) or
 ``constraint_violated`` (``|u| > u_max``) or ``hunting`` (a limit cycle: the rod's
 peak-to-peak over the last second above ``montecarlo.hunting_limit_mm``). A scenario can
 have several reasons.
-Metrics percentiles are over all (scenario, distance) pairs with finite values.
+Metrics percentiles are over all (scenario, distance) pairs with finite values (``metrics``, pooled
+over the distances) and per distance (``metrics_by_distance``). Values computed in float32
+(``montecarlo.dtype``) are written to 6 significant digits, float32's precision.
 
 Chunks of ``montecarlo.chunk_size`` scenarios keep memory bounded; each chunk's
 batch (chunk x distances) is sharded over all devices by the rollout.
@@ -35,7 +37,7 @@ from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, per
                                  perturbation_static, simulated_plant)
 
 __all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS", "scenarios_csv", "write_outputs",
-           "summary_line"]
+           "summary_line", "shown"]
 
 
 
@@ -49,6 +51,8 @@ class MonteCarloResult:
     wall_s: float
     devices: int
     steps: int
+    dtype: str = "float64"   # the controller arithmetic of the metrics (montecarlo.dtype)
+    plant_kind: str = "arx"
 
 
 def _run_chunk(cfg, loop, params, scen, offset, dist, pstatic):
@@ -59,15 +63,22 @@ def _run_chunk(cfg, loop, params, scen, offset, dist, pstatic):
 
 
 def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = True,
-                   controller: str = "ng-cmpc") -> MonteCarloResult:
+                   controller: str = "ng-cmpc", log=None) -> MonteCarloResult:
     """Run ``n`` perturbed scenarios at every configured distance.
 
     ``controller`` is a name of the registry (:mod:`ngmpc_jax.controllers`) and ``params`` its
     parameters. The linear ``unstable`` check (a Jury test of the DMPC loop) applies to the
     certifiable controllers on the linear plant only; elsewhere it is reported false and an
     unstable loop shows up as ``not_settled``, ``hunting`` or ``non_finite``.
+
+    With ``progress``, a bar over the scenarios, then one line on stderr for each stage after it
+    (the Jury test, the envelope's trajectories); ``log`` replaces those lines' printer.
     """
+    import sys
+
     from tqdm.auto import tqdm
+
+    say = log or ((lambda m: tqdm.write(f"montecarlo: {m}", file=sys.stderr)) if progress else (lambda m: None))
 
     t0 = time.perf_counter()
     scen = draw_scenarios(cfg, n, seed)
@@ -88,6 +99,7 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
 
     stable = np.ones(n, bool)
     if ctrl.certifiable and cfg.plant.kind != "physics":
+        say(f"{n} scenarios run in {time.perf_counter() - t0:.1f} s; Jury test of the {n} perturbed linear loops")
         stable = perturbed_loop_stable(ctrl.design(params, loop.static, plant_from_config(cfg.plant), cfg.plant.Ts),
                                        *linear_plants(cfg, scen))
     per = failure_reasons({k: metrics[k] for k in METRIC_NAMES}, overshoot_limit_pct=cfg.montecarlo.overshoot_limit_pct,
@@ -99,23 +111,33 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
     envelope = {}
     n_env = min(n, cfg.montecarlo.envelope_scenarios)
     if n_env:
+        say(f"trajectories of {n_env} scenarios for the envelope plot")
         res = _run_chunk(cfg, loop.replace(trajectories=True), params, scen.slice(0, n_env), 0, dist, pstatic)
         ys = np.asarray(res.ys, np.float64).reshape(n_env, n_dist, -1)
         t = np.arange(ys.shape[-1]) * cfg.plant.Ts
         for j, r in enumerate(dist):
             p5, p50, p95 = np.percentile(ys[:, j], [5, 50, 95], axis=0)
             envelope[float(r)] = (t, p5, p50, p95)
+    say(f"done in {time.perf_counter() - t0:.1f} s")
     return MonteCarloResult(scen, dist, metrics, reasons, envelope, time.perf_counter() - t0, len(jax.devices()),
-                            cfg.steps)
+                            cfg.steps, cfg.montecarlo.dtype, cfg.plant.kind)
 
 
-def _stats(x: np.ndarray) -> dict:
+def shown(x: float, dtype: str) -> float:
+    """``x`` as the summary shows it: a value computed in float32 to 6 significant digits, the precision
+    float32 arithmetic leaves it (0.45, not 0.44999998807907104; 0.97, not 0.96999997, which is 97
+    times 0.01 in float32); float64 values as they are."""
+    x = float(x)
+    return float(f"{x:.6g}") if dtype == "float32" and np.isfinite(x) else x
+
+
+def _stats(x: np.ndarray, dtype: str = "float64") -> dict:
     x = x[np.isfinite(x)]
     if x.size == 0:
         return {"p5": None, "p50": None, "p95": None, "mean": None, "max": None, "n": 0}
     p5, p50, p95 = np.percentile(x, [5, 50, 95])
-    return {"p5": float(p5), "p50": float(p50), "p95": float(p95), "mean": float(np.mean(x)),
-            "max": float(np.max(x)), "n": int(x.size)}
+    r = lambda v: shown(v, dtype)  # noqa: E731
+    return {"p5": r(p5), "p50": r(p50), "p95": r(p95), "mean": r(np.mean(x)), "max": r(np.max(x)), "n": int(x.size)}
 
 
 def summarise(res: MonteCarloResult, *, controller: str, config: str, package_version: str) -> dict:
@@ -129,7 +151,10 @@ def summarise(res: MonteCarloResult, *, controller: str, config: str, package_ve
         "distances_mm": [float(x) for x in res.distances_mm],
         "failure_rate": float(np.mean(failed)) if res.scenarios.n else 0.0,
         "failures": {k: int(np.sum(res.reasons[k])) for k in FAILURE_REASONS},
-        "metrics": {name: _stats(res.metrics[name]) for name in METRIC_NAMES},
+        "metrics": {name: _stats(res.metrics[name], res.dtype) for name in METRIC_NAMES},
+        "metrics_pooled_over": "every (scenario, distance) pair with a finite value; metrics_by_distance: per distance",
+        "metrics_by_distance": {f"{d:g}": {name: _stats(res.metrics[name][:, j], res.dtype) for name in METRIC_NAMES}
+                                for j, d in enumerate(res.distances_mm)},
         "timing": {"wall_s": res.wall_s,
                    "scenario_steps_per_s": res.scenarios.n * res.distances_mm.size * res.steps / max(res.wall_s, 1e-9)},
         "provenance": {"config": config, "package_version": package_version,
@@ -138,19 +163,27 @@ def summarise(res: MonteCarloResult, *, controller: str, config: str, package_ve
 
 
 def scenarios_csv(res: MonteCarloResult) -> str:
-    """One row per scenario: its perturbation values, metrics per distance, and failure reasons."""
+    """One row per scenario: its perturbation values (the families that act on this plant kind), metrics
+    per distance, and failure reasons."""
     import csv
     import io
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    fams = list(res.scenarios.values)
+    from ngmpc_jax.config import LINEAR_ONLY_FAMILIES, PHYSICS_ONLY_FAMILIES
+
+    physics = res.plant_kind == "physics"
+    idle = LINEAR_ONLY_FAMILIES if physics else PHYSICS_ONLY_FAMILIES   # families that do not act on this plant
+    fams = [f for f in res.scenarios.values if f not in idle]
+    pole = [] if physics else ["plant_max_pole"]
     cols = [f"{m}@{d:g}" for d in res.distances_mm for m in METRIC_NAMES]
-    w.writerow(["scenario"] + fams + ["plant_max_pole"] + cols + ["failed"] + list(FAILURE_REASONS))
+    w.writerow(["scenario"] + fams + pole + cols + ["failed"] + list(FAILURE_REASONS))
     failed = np.any([res.reasons[k] for k in FAILURE_REASONS], axis=0)
+    num = lambda v: repr(shown(v, res.dtype))  # noqa: E731
     for i in range(res.scenarios.n):
-        row = [i] + [repr(float(res.scenarios.values[f][i])) for f in fams] + [repr(float(res.scenarios.plant_max_pole[i]))]
-        row += [repr(float(res.metrics[m][i, j])) for j in range(res.distances_mm.size) for m in METRIC_NAMES]
+        row = [i] + [repr(float(res.scenarios.values[f][i])) for f in fams]
+        row += [] if physics else [repr(float(res.scenarios.plant_max_pole[i]))]
+        row += [num(res.metrics[m][i, j]) for j in range(res.distances_mm.size) for m in METRIC_NAMES]
         row += [int(failed[i])] + [int(res.reasons[k][i]) for k in FAILURE_REASONS]
         w.writerow(row)
     return buf.getvalue()
@@ -169,12 +202,14 @@ def write_outputs(folder, res: MonteCarloResult, summary: dict, cfg: Config) -> 
     write_json(folder / "summary.json", summary)
     (folder / "scenarios.csv").write_text(scenarios_csv(res))
     name = Path(cfg.source).name
-    plot_histograms(folder / "histograms.png", res.metrics, METRIC_NAMES, f"{label}, {n} perturbed plants ({name})")
+    plot_histograms(folder / "histograms.png", res.metrics, METRIC_NAMES,
+                    f"{label}, {n} perturbed plants at each distance ({name})", distances=res.distances_mm)
     if res.envelope:
         plot_envelope(folder / "envelope.png", res.envelope,
                       f"{label}: median and p5-p95 of {min(n, cfg.montecarlo.envelope_scenarios)} perturbed plants",
                       band=cfg.experiment.settling_band)
-    plot_failures(folder / "failures.png", summary["failures"], n, f"failures by reason ({label})")
+    plot_failures(folder / "failures.png", summary["failures"], n, f"failures by reason ({label}, {name})",
+                  failed=int(round(summary["failure_rate"] * n)))
 
 
 def summary_line(res: MonteCarloResult, summary: dict, out_dir: str) -> str:
@@ -183,4 +218,5 @@ def summary_line(res: MonteCarloResult, summary: dict, out_dir: str) -> str:
     fmt = lambda d: "n/a" if d["p50"] is None else f"{d['p50']:.3f} (p95 {d['p95']:.3f})"  # noqa: E731
     return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {summary['devices']} device(s) in "
             f"{res.wall_s:.1f} s: failure rate {100 * summary['failure_rate']:.2f} % ({counts}); "
-            f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} %. Wrote {out_dir}/")
+            f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} % (p50 and p95 pooled over "
+            f"the distances; per distance in summary.json). Wrote {out_dir}/")
