@@ -172,7 +172,8 @@ def c_files(doc: dict) -> dict:
     files = {"ngmpc_controller.h": c_header(doc), "ngmpc_controller.c": c_source(doc),
              "ngmpc_gains.h": c_gains_header(doc), "ngmpc_gains.inc": c_gains_tables(doc)}
     files.update({name: _package_file(name) for name in HARNESS_FILES})
-    files["ngmpc_test_vectors.h"] = c_test_vectors(doc)
+    if "test_vectors" in doc:   # a whole gain document (a partial one, as tests/test_qp.py builds, has none)
+        files["ngmpc_test_vectors.h"] = c_test_vectors(doc)
     return files
 
 
