@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from ngmpc_jax.config import config_to_toml
+from ngmpc_jax.config import config_like_source
 from ngmpc_jax.metrics import METRIC_NAMES
 
 from .tune import TuneOutcome
@@ -18,7 +18,8 @@ __all__ = ["tuned_toml", "history_csv", "report_md", "summary_line", "losses_mat
 
 
 def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
-    """A complete config (every command accepts it) with the tuned gains, and a provenance header."""
+    """A complete config (every command accepts it) with the tuned gains, and a provenance header: the
+    source file's text with the tuned values edited in (its comments kept), or a compact dump."""
     c = out.certification
     head = [
         f"# Tuned by ngmpc-jax {version} from {source} on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
@@ -29,7 +30,7 @@ def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
     ]
     if out.fell_back:
         head.append("# No certified iterate was found: these are the start gains, unchanged.")
-    return config_to_toml(out.tuned_config, header="\n".join(head) + "\n\n")
+    return config_like_source(out.tuned_config, "\n".join(head))
 
 
 def losses_matrix(out: TuneOutcome) -> np.ndarray:
@@ -50,6 +51,22 @@ def history_csv(out: TuneOutcome) -> str:
     return buf.getvalue()
 
 
+TERM_MEANING = {
+    "loss": "the objective: performance + noise + penalty",
+    "performance": "the smooth tracking and overshoot terms over the batch (tuning.weights)",
+    "noise": "the valve-chatter term: weight times the std of u under measurement noise",
+    "penalty": "the stability penalty: grows when rho or rho_knl exceeds 1 - tuning.spectral_radius_margin",
+    "rho": "spectral radius of the nominal linear loop at k_nl = 1 (certified: <= 1 - margin)",
+    "rho_knl": "spectral radius at the constant k_nl = (1 + knl_margin) k_nl(e_max) (certified: <= 1 - margin)",
+    "noise_u_std_pwm": "std of u under the measurement noise, PWM counts",
+}
+
+
+def _reasons(failures: dict) -> str:
+    got = [f"{k} {v}" for k, v in failures.items() if v]
+    return ", ".join(got) if got else "none"
+
+
 def _fmt(v, spec=".3f"):
     return "never" if v is None else format(v, spec)
 
@@ -68,15 +85,20 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
     o0, o1 = out.objective_start, out.objective_tuned
     t = out.timing
     L = [f"# Tuning report: {cfg_source}", ""]
-    L += [f"Gradient tuner: {t['steps_run']} steps ({'early stop on a plateau' if out.result.stopped_early else 'all steps'}), "
+    from .tune import optimiser_settings
+    from .tuner import early_stop_text
+
+    stop = (early_stop_text(t["steps_run"], optimiser_settings(out.tuned_config)) if out.result.stopped_early
+            else "all of tuning.steps")
+    L += [f"Gradient tuner: {t['steps_run']} steps ({stop}), "
           f"{out.result.best_loss.size} restarts, {t['gradient_mode']}-mode gradients; the best certified iterate came "
           f"from restart {out.result.restart} at step {out.result.step}."
           + (" **No certified iterate was found; the start gains are kept.**" if out.fell_back else ""), ""]
     L += ["## Parameters", ""] + _params_table(out) + [""]
     L += ["## Objective on the training batch", "",
-          "| term | start | tuned |", "|---|---|---|"]
+          "| term | start | tuned | meaning |", "|---|---|---|---|"]
     for k in ("loss", "performance", "noise", "penalty", "rho", "rho_knl", "noise_u_std_pwm"):
-        L.append(f"| {k} | {o0[k]:.6g} | {o1[k]:.6g} |")
+        L.append(f"| {k} | {o0[k]:.6g} | {o1[k]:.6g} | {TERM_MEANING[k]} |")
     L += ["", "## Nominal plant: exact metrics", "",
           "| distance [mm] | | rise [s] | settling [s] | overshoot [%] | e_ss [mm] | max abs u [PWM] |",
           "|---|---|---|---|---|---|---|"]
@@ -89,7 +111,10 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
         L += ["", f"## Held-out Monte Carlo: {mb['n_scenarios']} perturbed plants (seed {mb['seed']}, never seen by "
               "the tuner) x every distance, real quantisers", "",
               f"Failure rate: start {100 * mb['failure_rate']:.2f} %, tuned {100 * ma['failure_rate']:.2f} % "
-              f"(start {mb['failures']}, tuned {ma['failures']}).", "", _hunting_line(out.tuned_config, mb, ma), "",
+              f"(start: {_reasons(mb['failures'])}; tuned: {_reasons(ma['failures'])}; a plant can fail for several "
+              "reasons).", "", _hunting_line(out.tuned_config, mb, ma), "",
+              "Percentiles over every (plant, distance) pair, pooled over the distances (per distance: "
+              "`summary.json`, `holdout.*.metrics_by_distance`).", "",
               "| metric | | p5 | p50 | p95 | max |", "|---|---|---|---|---|---|"]
         for name in METRIC_NAMES:
             for tag, m in (("start", mb), ("tuned", ma)):
@@ -112,7 +137,13 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
 
 def summary_line(out: TuneOutcome, out_dir: str) -> str:
     o0, o1 = out.objective_start["loss"], out.objective_tuned["loss"]
-    s = (f"Tuned {', '.join(out.names)} in {out.timing['steps_run']} steps ({out.timing['total_s']:.0f} s): robust "
+    from .tune import optimiser_settings
+    from .tuner import early_stop_text
+
+    settings = optimiser_settings(out.tuned_config)
+    steps = (f"in {out.timing['steps_run']} steps ({early_stop_text(out.timing['steps_run'], settings)})"
+             if out.result.stopped_early else f"in {out.timing['steps_run']} steps (all of tuning.steps)")
+    s = (f"Tuned {', '.join(out.names)} {steps}, {out.timing['total_s']:.0f} s: robust "
          f"objective {o0:.4g} -> {o1:.4g} ({100 * (o1 - o0) / o0:+.1f} %); ")
     if out.before is not None:
         mb, ma = out.before["montecarlo"], out.after["montecarlo"]

@@ -135,6 +135,8 @@ def optimise(loss_fn: Callable, theta0: dict, data, s: OptimiserSettings, *, cer
 
 
 def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step) -> TuneResult:
+    import sys
+
     from tqdm.auto import tqdm
 
     n = n_numbers(_take(theta0, 0))
@@ -177,11 +179,19 @@ def _optimise(loss_fn, theta0, data, s, *, certified, progress, on_step) -> Tune
                 on_step(history[-1])
             if k + 1 >= s.patience and np.all(since >= s.patience):
                 stopped = True
+                if progress:
+                    tqdm.write(f"tune: {early_stop_text(k + 1, s)}", file=sys.stderr)
                 break
     i = int(np.argmin(best))
     return TuneResult(theta=_take(best_theta, i), loss=float(best[i]), restart=i, step=int(best_step[i]),
                       history=history, best_loss=best, stopped_early=stopped, steps_run=k + 1,
                       compile_s=compile_s, wall_s=time.perf_counter() - t0, mode=mode)
+
+
+def early_stop_text(steps_run: int, s) -> str:
+    """Why the tuner stopped before ``s.steps``, in words."""
+    return (f"stopped early after {steps_run} of {s.steps} steps: no restart improved its best certified objective "
+            f"by {s.rel_tol:g} (relative) in the last {s.patience} steps (tuning.patience, tuning.rel_tol)")
 
 
 def _set(arr, i, value):
