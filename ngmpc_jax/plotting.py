@@ -136,19 +136,40 @@ def plot_failures(path, failures: dict, n: int, title: str, failed: int | None =
 
 
 def plot_loss(path, losses: np.ndarray, best_restart: int, title: str) -> None:
-    """Objective against step, one line per restart (``losses (steps, restarts)``)."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    """Objective against step, one line per restart (``losses (steps, restarts)``). The axis is set
+    by the best restart and the restarts' starting values; a restart that climbs far above them
+    (a stability penalty running away) leaves the plot, with a note saying where and how high."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
     losses = np.asarray(losses, np.float64)
-    for i in range(losses.shape[1]):
-        ax.plot(np.arange(losses.shape[0]), losses[:, i], lw=2.0 if i == best_restart else 0.9,
-                label=f"restart {i}" + (" (best)" if i == best_restart else ""))
-    ax.set_xlabel("step")
-    ax.set_ylabel("objective")
+    steps = np.arange(losses.shape[0])
     finite = losses[np.isfinite(losses)]
-    if finite.size and finite.min() > 0 and finite.max() / finite.min() > 20:
+    log = bool(finite.size and finite.min() > 0 and finite.max() / finite.min() > 20)
+    keep = np.concatenate([losses[:, best_restart], losses[0]])
+    keep = keep[np.isfinite(keep)]
+    top = None
+    if keep.size:   # a value 100 times the best restart's and the starts' is a runaway; the rest fits
+        runaway = float(np.max(keep)) * (100.0 if log else 3.0)
+        tame = finite[finite <= runaway]
+        top = float(np.max(tame)) * (1.5 if log else 1.05)
+    notes = []
+    for i in range(losses.shape[1]):
+        ax.plot(steps, losses[:, i], lw=2.0 if i == best_restart else 0.9,
+                label=f"restart {i}" + (" (best)" if i == best_restart else ""))
+        col = losses[:, i]
+        out = np.nonzero(np.isfinite(col) & (col > top))[0] if top is not None else []
+        if len(out):
+            notes.append(f"restart {i} leaves the plot at step {out[0]} (up to {np.nanmax(col):.3g})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective" + (" (log scale)" if log else ""))
+    if log:
         ax.set_yscale("log")
+    if top is not None and finite.size:
+        bottom = float(finite.min())
+        ax.set_ylim(bottom / 2 if log else bottom - 0.05 * (top - bottom), top)
+    if notes:
+        ax.text(0.99, 0.97, "\n".join(notes), ha="right", va="top", transform=ax.transAxes, fontsize=8)
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower left")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -189,18 +210,26 @@ def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], en
     plt.close(fig)
 
 
-def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str) -> None:
-    """Points in the plane of the first two criteria, coloured by the third, the front ringed:
-    all points (left) and a zoom on the front (right)."""
+def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str, *,
+                best: int | None = None, axis_labels=None) -> None:
+    """Points in the plane of the first two criteria, coloured by the third, the front ringed and
+    ``best`` (the point of least objective) starred: all points (left) and a zoom on the front (right).
+    ``axis_labels``: words for the three criteria (default: their column names)."""
     x, y, c = (np.asarray(points[k], np.float64) for k in labels)
+    words = list(axis_labels or labels)
     ok = np.isfinite(x) & np.isfinite(y)
     f = front & ok
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
     for ax, zoom in zip(axes, (False, True)):
         sc = ax.scatter(x[ok], y[ok], c=c[ok], s=14, cmap="viridis", vmin=0.0, vmax=max(1e-9, float(np.nanmax(c[ok], initial=0.0))))
         ax.scatter(x[f], y[f], s=60, facecolors="none", edgecolors="tab:red", label="Pareto front")
+        if best is not None and ok[best]:
+            ax.scatter([x[best]], [y[best]], marker="*", s=160, color="tab:orange", edgecolors="k", linewidths=0.6,
+                       zorder=5, label="least objective" + ("" if front[best] else " (not on the front)"))
         if zoom and f.any():
             xs, ys = x[f], y[f]
+            if best is not None and ok[best]:
+                xs, ys = np.append(xs, x[best]), np.append(ys, y[best])
             dx = max(xs.max() - xs.min(), 0.05 * max(abs(xs.max()), 1e-3))
             dy = max(ys.max() - ys.min(), 0.05 * max(abs(ys.max()), 1e-3))
             ax.set_xlim(xs.min() - dx, xs.max() + 2 * dx)
@@ -208,11 +237,11 @@ def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, s
             ax.set_title("zoom on the front")
         else:
             ax.set_title(title)
-        ax.set_xlabel(labels[0])
-        ax.set_ylabel(labels[1])
+        ax.set_xlabel(words[0])
+        ax.set_ylabel(words[1])
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.colorbar(sc, ax=axes, label=labels[2])
+    fig.colorbar(sc, ax=axes, label=words[2])
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 

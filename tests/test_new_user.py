@@ -12,7 +12,6 @@ import pytest
 
 from ngmpc_jax.config import (compact_toml, config_like_source, config_to_dict, load_config, parse_config,
                               plant_warnings, replace)
-
 from ngmpc_jax.metrics import FAILURE_REASONS, METRIC_NAMES
 
 from .conftest import PAPER
@@ -136,12 +135,59 @@ def test_scenarios_csv_has_only_the_families_that_act_on_the_plant(kind):
 
 
 # ----------------------------------------------------------------------------------------
+# Grid: the best point, whether it is on the front, and best.toml
+# ----------------------------------------------------------------------------------------
+
+
+def _grid(paper_cfg):
+    from tuning.grid import GridResult
+
+    k = np.array([1.0, 2.0, 3.0, 4.0])
+    cols = {"k": k, "objective": np.array([1.0, 2.0, 3.0, 4.0]),
+            "settling_p95_s": np.array([2.0, 1.0, 3.0, 0.5]), "overshoot_p95_pct": np.array([1.0, 0.5, 1.0, 3.0]),
+            "failure_rate": np.array([0.1, 0.0, 0.2, 0.0])}
+    X = np.stack([cols[c] for c in ("settling_p95_s", "overshoot_p95_pct", "failure_rate")], 1)
+    front = np.array([not np.any(np.all(X <= X[i], 1) & np.any(X < X[i], 1)) for i in range(4)])
+    return GridResult(["k"], cols, front, ("settling_p95_s", "overshoot_p95_pct", "failure_rate"), 4, 10, 1.0, "grid")
+
+
+def test_grid_best_point_off_the_front_is_said_and_written(paper_cfg, tmp_path):
+    from tuning.grid import best_config, dominated_by, summary_line
+
+    res = _grid(paper_cfg)
+    assert res.front.tolist() == [False, True, False, True]
+    assert dominated_by(res, 0) == 1            # point 1 beats point 0 on all three criteria
+    line = summary_line(res, "out")
+    assert "not on the Pareto front" in line and "k = 2 beats it" in line and "best.toml" in line
+    best = best_config(res, paper_cfg)
+    assert best.nonlinear_gain.k == 1.0 and best.mpc.R == paper_cfg.mpc.R
+
+
+# ----------------------------------------------------------------------------------------
+# Tuner and report texts
+# ----------------------------------------------------------------------------------------
+
+
+def test_early_stop_and_failure_texts():
+    from tuning.report import TERM_MEANING, _reasons
+    from tuning.tune import optimiser_settings
+    from tuning.tuner import early_stop_text
+
+    s = optimiser_settings(load_config(PAPER))
+    t = early_stop_text(7, s)
+    assert f"after 7 of {s.steps} steps" in t and str(s.patience) in t and "tuning.patience" in t
+    assert _reasons({"unstable": 0, "overshoot": 3, "hunting": 1}) == "overshoot 3, hunting 1"
+    assert _reasons({"unstable": 0}) == "none"
+    assert {"rho", "rho_knl"} <= set(TERM_MEANING)
+
+
+# ----------------------------------------------------------------------------------------
 # Plots: edge cases draw something readable (the images were looked at for issue 20)
 # ----------------------------------------------------------------------------------------
 
 
 def test_plots_edge_cases(tmp_path):
-    from ngmpc_jax.plotting import plot_failures, plot_histograms
+    from ngmpc_jax.plotting import plot_failures, plot_histograms, plot_loss
 
     res, _ = _fake_result()
     m = dict(res.metrics)
@@ -149,5 +195,7 @@ def test_plots_edge_cases(tmp_path):
     plot_histograms(tmp_path / "h.png", m, METRIC_NAMES, "t", distances=res.distances_mm)
     plot_failures(tmp_path / "f0.png", {r: 0 for r in FAILURE_REASONS}, 40, "none")
     plot_failures(tmp_path / "f1.png", {r: int(res.reasons[r].sum()) for r in FAILURE_REASONS}, 40, "some", failed=5)
-    for f in ("h", "f0", "f1"):
+    losses = np.vstack([np.linspace(10, 1, 50), np.geomspace(10, 1e8, 50), np.linspace(12, 2, 50)]).T
+    plot_loss(tmp_path / "l.png", losses, 0, "loss")
+    for f in ("h", "f0", "f1", "l"):
         assert (tmp_path / f"{f}.png").stat().st_size > 5000

@@ -331,3 +331,14 @@ def test_cli_tune_and_grid_write_their_files(tmp_path):
     assert len(rows) == 7 and rows[0].startswith("k,e_max,objective")
     assert (gout / "pareto.csv").read_text().splitlines()[0] == rows[0]
     assert (gout / "pareto.png").stat().st_size > 0
+    # best.toml: the grid point of least objective (from grid.csv), in a config every command accepts
+    import csv
+
+    grid = list(csv.DictReader((gout / "grid.csv").open()))
+    low = min(grid, key=lambda r: float(r["objective"]))
+    best = load_config(gout / "best.toml")
+    assert best.nonlinear_gain.k == float(low["k"]) and best.nonlinear_gain.e_max == float(low["e_max"])
+    assert best.mpc.R == load_config(PAPER).mpc.R
+    assert "written as best.toml" in proc.stdout
+    tuned_text = (out / "tuned.toml").read_text()   # the source's comments kept, one line per value
+    assert "# weight on eta; Q = C^T C" in tuned_text and "Ap = [[0.0, 1.0, 0.0]" in tuned_text

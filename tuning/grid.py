@@ -37,7 +37,7 @@ from ngmpc_jax.metrics import failure_reasons
 from .problem import TuningProblem, make_problem
 
 __all__ = ["GridResult", "grid_points", "grid_search", "pareto_front", "grid_csv", "pareto_csv", "summary_line",
-           "write_outputs"]
+           "write_outputs", "best_config", "dominated_by", "CRITERIA_LABELS"]
 
 CRITERIA = ("settling_p95_s", "overshoot_p95_pct", "failure_rate")
 SCORES = ("objective", "performance", "noise", "penalty", "spectral_radius", "certified", "settling_nominal_s",
@@ -197,25 +197,70 @@ def best_index(res: GridResult) -> int:
     return int(np.argmin(obj))
 
 
+CRITERIA_LABELS = {"settling_p95_s": "settling time, p95 over the batch [s]",
+                   "overshoot_p95_pct": "overshoot, p95 over the batch [%]",
+                   "failure_rate": "failure rate (fraction of perturbed plants)"}
+
+
+def _at(res: GridResult, i: int) -> str:
+    return ", ".join(f"{a} = {res.columns[a][i]:.4g}" for a in res.axes)
+
+
+def dominated_by(res: GridResult, i: int) -> int | None:
+    """A front point that dominates point ``i`` on the criteria (the one of least objective), or None."""
+    X = np.stack([res.columns[c] for c in res.criteria], axis=1)
+    dom = np.all(X <= X[i], axis=1) & np.any(X < X[i], axis=1) & res.front
+    if not dom.any():
+        return None
+    idx = np.nonzero(dom)[0]
+    return int(idx[np.argmin(res.columns["objective"][idx])])
+
+
 def summary_line(res: GridResult, out_dir: str) -> str:
     i = best_index(res)
     c = res.columns
-    at = ", ".join(f"{a} = {c[a][i]:.4g}" for a in res.axes)
+    j = dominated_by(res, i)
+    where = ("on the Pareto front" if res.front[i] else
+             "not on the Pareto front: the objective is the tuner's (its performance, noise and stability terms), "
+             "not these criteria, and "
+             + ("nothing" if j is None else f"{_at(res, j)}") + " beats it on all three criteria")
     return (f"{res.n_points} {'grid' if res.mode == 'grid' else 'random'} points x {res.n_scenarios} scenarios in "
-            f"{res.wall_s:.1f} s: best objective {c['objective'][i]:.4g} at {at} (settling p95 "
+            f"{res.wall_s:.1f} s: best objective {c['objective'][i]:.4g} at {_at(res, i)} (settling p95 "
             f"{c['settling_p95_s'][i]:.3f} s, overshoot p95 {c['overshoot_p95_pct'][i]:.2f} %, failure rate "
-            f"{100 * c['failure_rate'][i]:.1f} %); {int(res.front.sum())} points on the Pareto front of "
-            f"{', '.join(res.criteria)}. Wrote {out_dir}/")
+            f"{100 * c['failure_rate'][i]:.1f} %; {where}; written as best.toml); {int(res.front.sum())} points on "
+            f"the Pareto front of {', '.join(res.criteria)} (pareto.csv, pareto.png). Wrote {out_dir}/")
+
+
+def best_config(res: GridResult, cfg: Config) -> Config:
+    """``cfg`` with the grid point of least objective."""
+    from .tune import with_params
+
+    i = best_index(res)
+    p = {"k": cfg.nonlinear_gain.k, "e_max": cfg.nonlinear_gain.e_max, "R": cfg.mpc.R, "alpha": cfg.mpc.alpha,
+         "poles": np.asarray(cfg.observer.poles, np.float64)}
+    for a in res.axes:
+        v = float(res.columns[a][i])
+        p[a] = p["poles"] - p["poles"][0] + v if a == "poles" else v
+    return with_params(cfg, Params(**{k: np.asarray(v, np.float64) for k, v in p.items()}))
 
 
 def write_outputs(folder, res: GridResult, cfg: Config) -> None:
-    """``grid.csv``, ``pareto.csv`` and ``pareto.png`` of ``ngmpc grid``."""
+    """``grid.csv``, ``pareto.csv``, ``pareto.png`` and ``best.toml`` of ``ngmpc grid``."""
     from pathlib import Path
 
+    from ngmpc_jax.config import config_like_source
     from ngmpc_jax.plotting import plot_pareto
 
     folder = Path(folder)
     (folder / "grid.csv").write_text(grid_csv(res))
     (folder / "pareto.csv").write_text(pareto_csv(res))
+    i = best_index(res)
     plot_pareto(folder / "pareto.png", res.columns, res.front, res.criteria,
-                f"{res.n_points} points x {res.n_scenarios} scenarios ({Path(cfg.source).name})")
+                f"{res.n_points} points x {res.n_scenarios} scenarios ({Path(cfg.source).name})",
+                best=i, axis_labels=[CRITERIA_LABELS.get(c, c) for c in res.criteria])
+    c = res.columns
+    head = (f"# Best objective of `ngmpc grid {cfg.source}`: {c['objective'][i]:.6g} at {_at(res, i)} over "
+            f"{res.n_points} points x {res.n_scenarios} scenarios\n# (settling p95 {c['settling_p95_s'][i]:.3f} s, "
+            f"overshoot p95 {c['overshoot_p95_pct'][i]:.2f} %, failure rate {100 * c['failure_rate'][i]:.1f} %; "
+            f"{'on' if res.front[i] else 'not on'} the Pareto front of pareto.csv).")
+    (folder / "best.toml").write_text(config_like_source(best_config(res, cfg), head))
