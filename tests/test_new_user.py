@@ -58,6 +58,14 @@ def test_config_like_source_adds_a_missing_key_and_falls_back_to_compact(paper_c
     assert all(s == "" or s.startswith(("#", "[")) or " = " in s for s in compact.splitlines())
 
 
+def test_config_like_source_writes_an_inline_table_over_default_sub_tables():
+    # the grid's axes given inline (as `ngmpc grid --set tuning.grid={...}` does): written as one line
+    cfg = load_config(PAPER, ["tuning.grid={k = [4.0, 12.0], e_max = [0.05, 0.1, 0.2]}", "tuning.n_plants=2"])
+    text = config_like_source(cfg)
+    assert "# weight on eta; Q = C^T C" in text and _same_config(text, cfg)
+    assert sum(1 for s in text.splitlines() if s.startswith("grid = {")) == 1
+
+
 def test_supply_pressure_on_the_arx_plant_is_warned_about(paper_cfg):
     assert plant_warnings(paper_cfg) == []
     w = plant_warnings(replace(paper_cfg, {"plant.supply_pressure_MPa": 0.4}))

@@ -169,7 +169,9 @@ def config_like_source(cfg, header: str = "", source_text: str | None = None) ->
         old = dict(_leaves(have))
         lines = text.splitlines()
         new_leaves = dict(_leaves(want))
-        for path, v in list(new_leaves.items()) + [(p, _DELETE) for p in old if p not in new_leaves]:
+        gone = [p for p in old if p not in new_leaves   # not under a table written whole (an inline table)
+                and not any(p[:i] in new_leaves for i in range(1, len(p)))]
+        for path, v in list(new_leaves.items()) + [(p, _DELETE) for p in gone]:
             if v is _DELETE or path not in old or old[path] != v:
                 if not _edit(lines, path, v):
                     raise ValueError(f"cannot edit {'.'.join(path)}")
