@@ -76,7 +76,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("montecarlo", help="robustness Monte Carlo over perturbed plants")
     _add_common(p)
     p.add_argument("--gains", metavar="FILE",
-                   help="take k, e_max, R, alpha and the observer poles from this config (e.g. a tuned.toml)")
+                   help="take k, e_max, R, alpha and the observer poles (or the baseline's parameters) from this "
+                        "config (a tuned.toml, say) or from a gains.json of ngmpc export (checked as ngmpc verify "
+                        "does; FILE ending in .json)")
     p.add_argument("--controller", default="ng-cmpc", choices=[n for n in controllers.names() if n != "mpc"],
                    help="a controller of the registry (its parameters from the config, or from --gains)")
     p.add_argument("--n", type=int, default=1000,
@@ -115,7 +117,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
     _add_common(p)
-    _add_out(p, "write table2.csv, figure6_knl.png, figure8_step_<mm>.png, report.md, paper_calibrated.toml")
+    _add_out(p, "write table2.csv, figure6_knl.png, figure8_step_<mm>.png, figure8_calibrated_step_<mm>.png, report.md, "
+             "paper_calibrated.toml")
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
 

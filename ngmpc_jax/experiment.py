@@ -160,13 +160,19 @@ def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool) -> dic
 
 def controller_params(cfg: Config, controller: str, gains_path: str | None = None):
     """A controller's parameters: the config's, or those of another config ``gains_path`` (a
-    tuned.toml, say), run with this config's plant, horizons and perturbations."""
-    from .config import load_config
+    tuned.toml, say, or a gains.json of ``ngmpc export``: checked as ``ngmpc verify`` checks it, its
+    parameters from the config it records), run with this config's plant, horizons and perturbations."""
+    from .config import load_config, parse_config
 
     ctrl = controllers.get(controller)
     if gains_path is None:
         return ctrl.params(cfg)
-    src = load_config(gains_path)
+    if str(gains_path).endswith(".json"):
+        from .gainfile import load
+
+        src = parse_config(load(gains_path)["config"], f"{gains_path} (its config)")
+    else:
+        src = load_config(gains_path)
     if ctrl.certifiable and (src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np
                              or len(src.observer.poles) != len(cfg.observer.poles)):
         raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")

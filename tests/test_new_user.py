@@ -207,3 +207,30 @@ def test_plots_edge_cases(tmp_path):
     plot_loss(tmp_path / "l.png", losses, 0, "loss")
     for f in ("h", "f0", "f1", "l"):
         assert (tmp_path / f"{f}.png").stat().st_size > 5000
+
+
+# ----------------------------------------------------------------------------------------
+# --gains takes a gains.json too
+# ----------------------------------------------------------------------------------------
+
+
+def test_gains_flag_takes_an_exported_gain_file(paper_cfg, tmp_path, capsys):
+    import json
+
+    from ngmpc_cli.main import main
+    from ngmpc_jax.experiment import controller_params
+
+    out = tmp_path / "exp"
+    assert main(["export", str(PAPER), "--out", str(out), "--set", "nonlinear_gain.k=6.0", "--set", "mpc.R=0.2"]) == 0
+    doc = json.loads((out / "gains.json").read_text())
+    p = controller_params(paper_cfg, "ng-cmpc", str(out / "gains.json"))
+    assert float(p.k) == doc["nonlinear_gain"]["k"] == 6.0 and float(p.R) == doc["mpc"]["R"] == 0.2
+    np.testing.assert_array_equal(np.asarray(p.poles), doc["observer"]["poles"])
+    bad = tmp_path / "bad.json"
+    bad.write_text((out / "gains.json").read_text().replace('"k": 6.0', '"k": 7.0', 1))
+    capsys.readouterr()
+    rc = main(["montecarlo", str(PAPER), "--gains", str(bad), "--n", "4", "--out", str(tmp_path / "mc"),
+               "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "bad.json" in err and "Traceback" not in err
+    assert not (tmp_path / "mc").exists()
