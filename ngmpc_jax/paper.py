@@ -13,6 +13,8 @@ import csv
 import math
 from importlib import resources
 
+import numpy as np
+
 from . import controllers
 from .config import Config
 from .experiment import simulate
@@ -107,8 +109,10 @@ def claims(rows: list[dict], *, os_tol_pct: float = 0.05, ess_large_mm: float = 
     return out
 
 
-def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
-    """Table 2 rows on a perturbed plant (one fixed perturbation, e.g. the calibrated plant)."""
+def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str, runs: dict | None = None) -> list[dict]:
+    """Table 2 rows on a perturbed plant (one fixed perturbation, e.g. the calibrated plant). With
+    ``runs`` (a dict), also its trajectories as :func:`reproduce` gives them: ``runs[controller]`` is
+    a list of ``{distance_mm, y_mm, u_pwm, settling_time_s}`` (for Figure 8 on that plant)."""
     import jax
     import jax.numpy as jnp
 
@@ -124,9 +128,16 @@ def perturbed_rows(cfg: Config, pert, pstatic, plant_name: str) -> list[dict]:
     rows = []
     for name, c in CONTROLLERS.items():
         ctrl = controllers.get(c)
-        res = rollout(LoopSpec.from_config(cfg, ctrl, dtype="float64"), ctrl.params(cfg), dist, plant,
-                      perturbation=pert, perturbation_static=pstatic)
+        spec = LoopSpec.from_config(cfg, ctrl, dtype="float64")
+        if runs is not None:
+            spec = spec.replace(trajectories=True)
+        res = rollout(spec, ctrl.params(cfg), dist, plant, perturbation=pert, perturbation_static=pstatic)
         m = res.metrics
+        if runs is not None:
+            ys, us = np.asarray(res.ys, np.float64), np.asarray(res.us, np.float64)
+            runs[name] = [{"distance_mm": float(d), "y_mm": ys[i].tolist(), "u_pwm": us[i].tolist(),
+                           "settling_time_s": (float(m.settling_time_s[i]) if math.isfinite(float(m.settling_time_s[i]))
+                                               else None)} for i, d in enumerate(cfg.experiment.distances_mm)]
         for i, d in enumerate(cfg.experiment.distances_mm):
             val = lambda x: None if not math.isfinite(float(x[i])) else float(x[i])  # noqa: E731
             ref = paper.get((float(d), name), {})

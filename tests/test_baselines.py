@@ -228,8 +228,10 @@ def test_reproduce_paper(tmp_path):
             assert rel <= err / 100 + 0.03
     row = next(x for x in rows if x["controller"] == "PFC-O" and float(x["distance_mm"]) == 50.0)
     assert float(row["paper_e_ss_mm"]) == 5.14 and paper_table2()[(150.0, "PI")]["overshoot_pct"] is None
-    for f in ("figure6_knl.png", "figure8_step_50.png", "figure8_step_100.png", "figure8_step_150.png", "report.md"):
+    for f in ("figure6_knl.png", "figure8_step_50.png", "figure8_step_100.png", "figure8_step_150.png", "report.md",
+              "figure8_calibrated_step_50.png", "figure8_calibrated_step_150.png"):
         assert (out / f).stat().st_size > 0
+    assert "| plant | distance [mm] | controller |" in report and "| calibrated | 50 | CMPC |" in report
     # hand-made rows: NG-CMPC faster than CMPC at 50 mm only; PI overshoots 30 % and settles last everywhere
     mk = lambda d, c, tr, ts, os, ess: dict(distance_mm=d, controller=c, t_r_s=tr, t_s_s=ts, overshoot_pct=os, e_ss_mm=ess)  # noqa: E731
     fake = []

@@ -5,7 +5,8 @@ judged, on the identified model and on a calibrated plant.
 :mod:`tuning.baseline_tune`), runs the four controllers (:func:`ngmpc_jax.paper.reproduce`),
 calibrates the linear plant to the paper's CMPC column (:mod:`tuning.calibrate`) and judges
 every claim (:func:`ngmpc_jax.paper.claims`); :func:`write_outputs` writes ``table2.csv``,
-``figure6_knl.png``, ``figure8_step_<mm>.png``, ``report.md`` and ``paper_calibrated.toml``.
+``figure6_knl.png``, ``figure8_step_<mm>.png`` (and ``figure8_calibrated_step_<mm>.png`` on the calibrated
+plant), ``report.md`` and ``paper_calibrated.toml``.
 """
 
 from __future__ import annotations
@@ -15,9 +16,7 @@ import dataclasses
 import io
 from pathlib import Path
 
-import tomli_w
-
-from ngmpc_jax.config import Config
+from ngmpc_jax.config import Config, config_like_source, parse_config
 from ngmpc_jax.paper import TABLE2_COLUMNS, calibrated_config, claims, paper_table2, perturbed_rows, reproduce
 from ngmpc_jax.plotting import plot_controllers, plot_knl
 
@@ -35,6 +34,7 @@ class Reproduction:
     calibration: Calibration | None
     calibrated_found: list | None
     tuned: dict                  # kind -> BaselineOutcome (empty with tune_baselines=False)
+    calibrated_runs: dict | None = None   # label -> trajectories on the calibrated plant
 
     @property
     def physics(self) -> bool:
@@ -58,15 +58,18 @@ def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None) -> Re
     say("simulating the four controllers at every distance")
     rows, runs = reproduce(cfg, "physics" if physics else "nominal")
     found = claims(rows)
-    cal = cal_found = None
+    cal = cal_found = cal_runs = None
     if not physics:  # the calibrated plant is the linear model with fitted perturbations
         say("calibrating the linear plant to the paper's CMPC column")
         cal = calibrate(cfg)
         pert, ps = perturbation_of(cal.values, 1, cfg.plant.stroke_mm)
-        cal_rows = perturbed_rows(cfg, pert, ps, "calibrated")
+        say("simulating the four controllers on the calibrated plant")
+        cal_runs = {}
+        cal_rows = perturbed_rows(cfg, pert, ps, "calibrated", runs=cal_runs)
         cal_found = claims(cal_rows)
         rows = rows + cal_rows
-    return Reproduction(cfg, rows, runs, found, cal, cal_found, tuned)
+    say("done; writing the outputs")
+    return Reproduction(cfg, rows, runs, found, cal, cal_found, tuned, cal_runs)
 
 
 def table2_csv(rows: list) -> str:
@@ -89,13 +92,17 @@ def write_outputs(folder, r: Reproduction) -> None:
         plot_controllers(folder / f"figure8_step_{d:g}.png", cfg.plant.Ts, r.runs, d,
                          f"step to {d:g} mm on the {'physics plant' if r.physics else 'identified model'} "
                          f"({name}; Figure 8)")
+        if r.calibrated_runs:
+            plot_controllers(folder / f"figure8_calibrated_step_{d:g}.png", cfg.plant.Ts, r.calibrated_runs, d,
+                             f"step to {d:g} mm on the calibrated plant ({name}; Figure 8)")
     (folder / "report.md").write_text(report_md(r))
     cal = r.calibration
     if cal is not None:
         head = (f"# Calibrated plant: {cfg.source} with fixed perturbations fitted by `ngmpc reproduce-paper` so that\n"
                 f"# simulated CMPC matches the paper's CMPC rise and settling times; worst relative error "
                 f"{100 * cal.error:.1f} % (target 10 %).\n\n")
-        (folder / "paper_calibrated.toml").write_text(head + tomli_w.dumps(calibrated_config(cfg, cal.values)))
+        cal_cfg = parse_config(calibrated_config(cfg, cal.values), cfg.source)
+        (folder / "paper_calibrated.toml").write_text(config_like_source(cal_cfg, head))
 
 
 def summary_line(r: Reproduction, out_dir: str) -> str:
@@ -129,10 +136,10 @@ def report_md(r: Reproduction) -> str:
           "the paper's CMPC column (below; written as `paper_calibrated.toml`)." if cal is not None else
           "Plant: `physics`, the physics model of `[physics_plant]` (docs/physics-plant.md), which the controllers do "
           "not know: they are designed on the identified `[plant]`."), "",
-         "| distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "| plant | distance [mm] | controller | t_r [s] | paper | t_s [s] | paper | OS [%] | paper | e_ss [mm] | paper |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        L.append(f"| {r['distance_mm']:g} | {r['controller']} | {f(r['t_r_s'])} | {f(r['paper_t_r_s'])} | "
+        L.append(f"| {r['plant']} | {r['distance_mm']:g} | {r['controller']} | {f(r['t_r_s'])} | {f(r['paper_t_r_s'])} | "
                  f"{f(r['t_s_s'])} | {f(r['paper_t_s_s'])} | {f(r['overshoot_pct'])} | {f(r['paper_overshoot_pct'])} | "
                  f"{f(r['e_ss_mm'], '.2e')} | {f(r['paper_e_ss_mm'])} |")
     L += ["", f"## The paper's claims on the {'identified model' if cal is not None else 'physics plant'}", "",
