@@ -72,7 +72,7 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="step distance in mm (repeatable; default: experiment.distances_mm)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.add_argument("--trajectory", action="store_true", help="include y_mm and u_pwm arrays in the JSON")
-    _add_out(p, "write trajectories.csv, metrics.json and step_response.png", required=False)
+    _add_out(p, "write trajectories.csv, metrics.json and step_responses.png", required=False)
     p = sub.add_parser("montecarlo", help="robustness Monte Carlo over perturbed plants")
     _add_common(p)
     p.add_argument("--gains", metavar="FILE",
@@ -167,7 +167,7 @@ def _cmd_simulate(args, cfg) -> None:
         return
     print(simulate_text(out, cfg))
     if args.out:
-        print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
+        print(f"wrote {args.out}/trajectories.csv, metrics.json, step_responses.png")
 
 
 def _distributed(args) -> None:

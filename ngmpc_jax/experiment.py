@@ -234,7 +234,7 @@ def trajectories_csv(out: dict, Ts: float) -> str:
 
 
 def write_simulate_outputs(folder, out: dict, cfg: Config) -> None:
-    """``trajectories.csv``, ``metrics.json`` and ``step_response.png`` of ``ngmpc simulate --out``."""
+    """``trajectories.csv``, ``metrics.json`` and ``step_responses.png`` of ``ngmpc simulate --out``."""
     from pathlib import Path
 
     from .io import write_json
@@ -245,5 +245,5 @@ def write_simulate_outputs(folder, out: dict, cfg: Config) -> None:
     metrics = {"controller": out["controller"], "config": cfg.source,
                "results": [{k: v for k, v in r.items() if k not in ("y_mm", "u_pwm")} for r in out["results"]]}
     write_json(folder / "metrics.json", metrics)
-    plot_step_responses(folder / "step_response.png", cfg.plant.Ts, out["results"],
+    plot_step_responses(folder / "step_responses.png", cfg.plant.Ts, out["results"],
                         f"{controllers.get(out['controller']).label} step responses ({Path(cfg.source).name})")

@@ -33,17 +33,30 @@ def _finish_step_figure(fig, ax_y, ax_u, path, title: str) -> None:
 
 
 def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> None:
-    """Position and valve command against time for each distance, as the paper's Figure 8."""
-    fig, (ax_y, ax_u) = _step_figure()
+    """Position and valve command against time for each distance, as the paper's Figure 8, over a
+    zoom on the error r - y: a limit cycle of 1 mm, invisible at the scale of a 150 mm step, shows
+    there (the zoom's scale is set by the error over the second half of the run)."""
+    fig, (ax_y, ax_e, ax_u) = plt.subplots(3, 1, figsize=(8, 7.6), sharex=True,
+                                           gridspec_kw={"height_ratios": [3, 1.6, 1.4]})
+    late = []
     for row in results:
-        y = np.asarray(row["y_mm"])
+        y = np.asarray(row["y_mm"], np.float64)
         t = np.arange(y.size) * Ts
+        e = row["distance_mm"] - y
         line, = ax_y.plot(t, y, label=f"{row['distance_mm']:g} mm")
         ax_y.axhline(row["distance_mm"], color=line.get_color(), lw=0.6, ls="--")
+        ax_e.plot(t, e, color=line.get_color(), lw=0.9)
         ax_u.plot(t, row["u_pwm"], color=line.get_color(), lw=0.8)
+        tail = e[y.size // 2:]
+        late.append(float(np.max(np.abs(tail[np.isfinite(tail)]), initial=0.0)))
     t_end = max(np.asarray(r["y_mm"]).size for r in results) * Ts
     settle = [r["settling_time_s"] for r in results if r["settling_time_s"] is not None]
     ax_y.set_xlim(0, min(t_end, max(3.0, 2.5 * max(settle, default=1.0))))
+    zoom = max(0.05, 1.5 * max(late, default=0.0))
+    ax_e.set_ylim(-zoom, zoom)
+    ax_e.axhline(0.0, color="k", lw=0.6)
+    ax_e.set_ylabel("error r - y [mm]\n(zoom)")
+    ax_e.grid(alpha=0.3)
     _finish_step_figure(fig, ax_y, ax_u, path, title)
 
 

@@ -83,14 +83,14 @@ def test_simulate_out_folder(capsys, tmp_path):
     out = tmp_path / "paper"
     rc, stdout, err = run(capsys, "simulate", PAPER, "--out", out)
     assert rc == 0, err
-    assert sorted(p.name for p in out.iterdir()) == [".ngmpc-output.json", "metrics.json", "step_response.png",
+    assert sorted(p.name for p in out.iterdir()) == [".ngmpc-output.json", "metrics.json", "step_responses.png",
                                                      "trajectories.csv"]
     assert json.loads((out / ".ngmpc-output.json").read_text())["command"] == "simulate"
     m = json.loads((out / "metrics.json").read_text())
     assert [r["distance_mm"] for r in m["results"]] == [50.0, 100.0, 150.0]
     lines = (out / "trajectories.csv").read_text().splitlines()
     assert lines[0] == "distance_mm,k,time_s,r_mm,y_mm,u_pwm" and len(lines) == 1 + 3 * 2000
-    assert (out / "step_response.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "step_responses.png").read_bytes()[:4] == b"\x89PNG"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folders left
 
 

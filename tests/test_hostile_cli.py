@@ -315,7 +315,7 @@ def test_replace_rules_and_modes(capsys, here):
         here.joinpath("empty").mkdir()
         rc, _, err = run(capsys, "simulate", PAPER, *SMALL, "--out", "empty")
         assert rc == 0 and err == "", err
-        assert _listing(here / "empty") == [MARKER, "metrics.json", "step_response.png", "trajectories.csv"]
+        assert _listing(here / "empty") == [MARKER, "metrics.json", "step_responses.png", "trajectories.csv"]
         assert stat.S_IMODE(os.stat(here / "empty").st_mode) == 0o755
         for f in (here / "empty").iterdir():
             assert stat.S_IMODE(os.stat(f).st_mode) == 0o644, f
