@@ -20,7 +20,7 @@ from ngmpc_jax import controllers
 __all__ = ["main"]
 
 EXIT_USAGE = 2
-TUNED_CONTROLLERS = ["ng-cmpc", "pi", "pfc-o"]   # the controllers `ngmpc tune` tunes
+TUNED_CONTROLLERS = ["ng-cmpc", "cmpc", "pi", "pfc-o"]   # the controllers `ngmpc tune` tunes
 
 # Bounds of the command-line counts; each keeps a run's memory and time bounded.
 SEED_LIMIT = 2**32            # seeds are NumPy SeedSequence / JAX PRNG words: [0, 2^32)
@@ -81,25 +81,26 @@ def _build_parser() -> argparse.ArgumentParser:
                         "does; FILE ending in .json)")
     p.add_argument("--controller", default="ng-cmpc", choices=[n for n in controllers.names() if n != "mpc"],
                    help="a controller of the registry (its parameters from the config, or from --gains)")
-    p.add_argument("--n", type=int, default=1000,
+    p.add_argument("--n", "--scenarios", dest="n", type=int, default=1000, metavar="N",
                    help=f"number of perturbed scenarios, in [1, {MAX_SCENARIOS:,}] (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws, in [0, 2^32)")
     _add_out(p, "write summary.json, scenarios.csv, histograms.png, envelope.png and failures.png")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host runs; see the README)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("tune", help="gradient-tune k, e_max, R, alpha and the observer poles ([tuning])")
     _add_common(p)
     p.add_argument("--controller", default="ng-cmpc", choices=TUNED_CONTROLLERS,
-                   help="pi (kp, ki) and pfc-o (clrt_s) are tuned with the same batch, objective and optimiser")
+                   help="cmpc (NG-CMPC with k = 0: R, alpha and the observer poles), pi (kp, ki) and pfc-o (clrt_s) "
+                        "are tuned with the same batch, objective and optimiser")
     _add_out(p, "write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("grid", help="grid or random search of the tuned parameters ([tuning.grid]), Pareto front")
     _add_common(p)
     _add_out(p, "write grid.csv, pareto.csv and pareto.png")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
     _add_common(p)
@@ -112,6 +113,7 @@ def _build_parser() -> argparse.ArgumentParser:
                    help=f"run N perturbed scenarios first (N <= {MAX_SCENARIOS:,}) and record the failure rate "
                         "(default: none)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo), in [0, 2^32)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar for --montecarlo on stderr")
     p.add_argument("--sign", metavar="KEY", help="sign gains.json with HMAC-SHA256 under the key in this file "
                    "(at least 32 bytes; ngmpc verify --key KEY then requires it)")
 
@@ -204,7 +206,7 @@ def _cmd_tune(args, cfg) -> None:
     from ngmpc_jax import __version__
     from ngmpc_jax.io import atomic_dir
 
-    if args.controller != "ng-cmpc":
+    if args.controller in ("pi", "pfc-o"):
         from tuning import baseline_tune
 
         o = baseline_tune.tune_baseline(cfg, args.controller, progress=not args.no_progress)
@@ -213,12 +215,15 @@ def _cmd_tune(args, cfg) -> None:
         print(baseline_tune.summary_line(o, args.out))
         return
     from tuning.report import summary_line, write_tune_outputs
-    from tuning.tune import tune
+    from tuning.tune import cmpc_config, tune
 
+    if args.controller == "cmpc":
+        cfg = cmpc_config(cfg)
     out = tune(cfg, progress=not args.no_progress)
     with atomic_dir(args.out) as tmp:
         write_tune_outputs(tmp, out, cfg, __version__)
-    print(summary_line(out, args.out))
+    print(summary_line(out, args.out) + (" (CMPC: nonlinear_gain.k = 0 in tuned.toml, k and e_max not tuned)"
+                                         if args.controller == "cmpc" else ""))
 
 
 def _cmd_grid(args, cfg) -> None:
@@ -244,7 +249,7 @@ def _cmd_export(args, cfg) -> None:
     if args.montecarlo:
         from tuning.montecarlo import run_montecarlo, summarise
 
-        res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=False)
+        res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=not args.no_progress)
         mc = summarise(res, controller="ng-cmpc", config=cfg.source, package_version=__version__)
     doc = gain_document(cfg, params, force=args.force, montecarlo=mc, version=__version__)
     if key is not None:
@@ -350,7 +355,7 @@ def _check_with_config(args, cfg) -> None:
                               f"of trajectory, more than simulate keeps ({MAX_TRAJECTORY_SAMPLES:,}); shorten the "
                               "experiment or give fewer distances")
     n_mc = {"montecarlo": getattr(args, "n", 0), "export": getattr(args, "montecarlo", 0),
-            "tune": cfg.tuning.holdout_n if getattr(args, "controller", None) == "ng-cmpc" else 0}.get(args.command, 0)
+            "tune": cfg.tuning.holdout_n if getattr(args, "controller", None) in ("ng-cmpc", "cmpc") else 0}.get(args.command, 0)
     env = min(n_mc, cfg.montecarlo.envelope_scenarios)
     if env and env * n_dist * cfg.steps > MAX_ENVELOPE_VALUES:
         most = max(MAX_ENVELOPE_VALUES // (n_dist * cfg.steps), 0)

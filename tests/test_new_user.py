@@ -234,3 +234,32 @@ def test_gains_flag_takes_an_exported_gain_file(paper_cfg, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "bad.json" in err and "Traceback" not in err
     assert not (tmp_path / "mc").exists()
+
+
+# ----------------------------------------------------------------------------------------
+# tune --controller cmpc: NG-CMPC with k = 0, k and e_max not tuned
+# ----------------------------------------------------------------------------------------
+
+
+def test_cmpc_tuning_config_runs_as_cmpc(paper_cfg):
+    from ngmpc_jax.config import ConfigError
+    from ngmpc_jax.experiment import simulate
+    from tuning.tune import cmpc_config
+
+    c = cmpc_config(paper_cfg)
+    assert c.nonlinear_gain.k == 0.0 and set(c.tuning.tuned) == set(paper_cfg.tuning.tuned) - {"k", "e_max"}
+    a = simulate(c, controller="ng-cmpc", distances_mm=[50.0])["results"][0]
+    b = simulate(paper_cfg, controller="cmpc", distances_mm=[50.0])["results"][0]
+    assert a["rise_time_s"] == b["rise_time_s"] and a["overshoot_pct"] == b["overshoot_pct"]
+    with pytest.raises(ConfigError, match="tuning.tuned"):
+        cmpc_config(replace(paper_cfg, {"tuning.tuned": ["k", "e_max"]}))
+
+
+def test_every_flag_has_help():
+    import argparse
+
+    from ngmpc_cli.main import _build_parser
+
+    sub = next(a for a in _build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [(name, b.option_strings) for name, p in sub.choices.items() for b in p._actions if not b.help]
+    assert missing == []

@@ -21,17 +21,28 @@ import jax
 import numpy as np
 
 from ngmpc_jax.certification import certify
-from ngmpc_jax.config import Config, replace
+from ngmpc_jax.config import Config, ConfigError, replace
 from ngmpc_jax.design import Params
 
 from .problem import TuningProblem, make_problem
 from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
 
-__all__ = ["TuneOutcome", "tune", "certify", "with_params", "optimiser_settings", "evaluate"]
+__all__ = ["TuneOutcome", "tune", "certify", "cmpc_config", "with_params", "optimiser_settings", "evaluate"]
 
 
 def optimiser_settings(cfg: Config) -> OptimiserSettings:
     return OptimiserSettings.from_config(cfg.tuning)
+
+
+def cmpc_config(cfg: Config) -> Config:
+    """The config ``ngmpc tune --controller cmpc`` tunes: CMPC is NG-CMPC with ``k = 0`` (``k_nl = 1``),
+    so ``nonlinear_gain.k = 0`` and ``k`` and ``e_max`` (which then do nothing) left out of
+    ``tuning.tuned``; the tuned config runs as CMPC under either name."""
+    names = [n for n in cfg.tuning.tuned if n not in ("k", "e_max")]
+    if not names:
+        raise ConfigError(f"tuning.tuned = {list(cfg.tuning.tuned)}: CMPC has no k or e_max to tune; name at least "
+                          "one of R, alpha, poles")
+    return replace(cfg, {"nonlinear_gain.k": 0.0, "tuning.tuned": names})
 
 
 def with_params(cfg: Config, p: Params) -> Config:
