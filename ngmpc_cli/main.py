@@ -123,6 +123,7 @@ def _build_parser() -> argparse.ArgumentParser:
              "paper_calibrated.toml")
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars or stage lines on stderr")
 
     p = sub.add_parser("identify", help="identify ARX(3) on the physics plant as the paper did (section 3)")
     _add_common(p)
@@ -267,8 +268,9 @@ def _cmd_reproduce(args, cfg) -> None:
     from ngmpc_jax.io import atomic_dir
     from tuning.reproduce import reproduce_paper, summary_line, write_outputs
 
-    r = reproduce_paper(cfg, tune_baselines=not args.no_tune_baselines,
-                        log=lambda msg: print(f"reproduce-paper: {msg}", file=sys.stderr, flush=True))
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"reproduce-paper: {msg}", file=sys.stderr,
+                                                                          flush=True))
+    r = reproduce_paper(cfg, tune_baselines=not args.no_tune_baselines, log=say, progress=not args.no_progress)
     with atomic_dir(args.out) as tmp:
         write_outputs(tmp, r)
     print(summary_line(r, args.out))

@@ -67,8 +67,11 @@ def _score(cfg: Config, X: np.ndarray, dist: np.ndarray, tr_ref, ts_ref, steps: 
     return np.where(np.isfinite(err), err, np.inf), tr, ts
 
 
-def calibrate(cfg: Config, *, n: int = 20000, rounds: int = 6, seed: int = 0, duration_s: float = 5.0) -> Calibration:
-    """Fit the families of :data:`FAMILIES` to the paper's CMPC rise and settling times."""
+def calibrate(cfg: Config, *, n: int = 20000, rounds: int = 6, seed: int = 0, duration_s: float = 5.0,
+              log=None) -> Calibration:
+    """Fit the families of :data:`FAMILIES` to the paper's CMPC rise and settling times. ``log`` gets a
+    line per round (the best worst relative error so far)."""
+    say = log or (lambda msg: None)
     paper = paper_table2()
     dist = np.asarray([d for d in cfg.experiment.distances_mm if (float(d), "CMPC") in paper], np.float64)
     tr_ref = np.array([paper[(float(d), "CMPC")]["t_r_s"] for d in dist])
@@ -79,12 +82,14 @@ def calibrate(cfg: Config, *, n: int = 20000, rounds: int = 6, seed: int = 0, du
     rng = np.random.default_rng(np.random.SeedSequence([seed, 13]))
     X = lo + (hi - lo) * rng.uniform(size=(n, len(FAMILIES)))
     e, _, _ = _score(cfg, X, dist, tr_ref, ts_ref, steps)
+    say(f"calibration: {n} random candidates, best worst relative error {100 * float(np.min(e)):.1f} %")
     for k in range(rounds):
         best = X[np.argsort(e)[:50]]
         Y = np.clip(np.repeat(best, n // 100, axis=0)
                     + rng.normal(size=(50 * (n // 100), len(FAMILIES))) * (hi - lo) * 0.15 * 0.6**k, lo, hi)
         ey, _, _ = _score(cfg, Y, dist, tr_ref, ts_ref, steps)
         X, e = np.concatenate([X, Y]), np.concatenate([e, ey])
+        say(f"calibration: round {k + 1} of {rounds}, best worst relative error {100 * float(np.min(e)):.1f} %")
     i = int(np.argmin(e))
     x = X[i].copy()
     x[FAMILIES.index("delay")] = round(x[FAMILIES.index("delay")])

@@ -41,8 +41,9 @@ class Reproduction:
         return self.cfg.plant.kind == "physics"
 
 
-def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None) -> Reproduction:
-    """Everything ``ngmpc reproduce-paper`` reports (module docstring). ``log`` gets progress notes."""
+def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None, progress: bool = False) -> Reproduction:
+    """Everything ``ngmpc reproduce-paper`` reports (module docstring). ``log`` gets progress notes;
+    ``progress`` shows the baseline tuners' bars."""
     say = log or (lambda msg: None)
     tuned = {}
     if tune_baselines:
@@ -51,7 +52,7 @@ def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None) -> Re
 
         for kind in ("pi", "pfc-o"):
             say(f"tuning {kind} with NG-CMPC's batch and objective")
-            o = tune_baseline(cfg, kind, progress=False)
+            o = tune_baseline(cfg, kind, progress=progress)
             tuned[kind] = o
             cfg = o.tuned_config
     physics = cfg.plant.kind == "physics"
@@ -61,7 +62,7 @@ def reproduce_paper(cfg: Config, *, tune_baselines: bool = True, log=None) -> Re
     cal = cal_found = cal_runs = None
     if not physics:  # the calibrated plant is the linear model with fitted perturbations
         say("calibrating the linear plant to the paper's CMPC column")
-        cal = calibrate(cfg)
+        cal = calibrate(cfg, log=say)
         pert, ps = perturbation_of(cal.values, 1, cfg.plant.stroke_mm)
         say("simulating the four controllers on the calibrated plant")
         cal_runs = {}
