@@ -182,7 +182,7 @@ def plot_loss(path, losses: np.ndarray, best_restart: int, title: str) -> None:
     if notes:
         ax.text(0.99, 0.97, "\n".join(notes), ha="right", va="top", transform=ax.transAxes, fontsize=8)
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
