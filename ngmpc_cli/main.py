@@ -250,7 +250,11 @@ def _cmd_export(args, cfg) -> None:
     if args.montecarlo:
         from tuning.montecarlo import run_montecarlo, summarise
 
-        res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=not args.no_progress)
+        from ngmpc_jax.config import replace
+
+        # the failure rate only: no envelope trajectories (export writes no plot)
+        res = run_montecarlo(replace(cfg, {"montecarlo.envelope_scenarios": 0}), params, args.montecarlo, args.seed,
+                             progress=not args.no_progress)
         mc = summarise(res, controller="ng-cmpc", config=cfg.source, package_version=__version__)
     doc = gain_document(cfg, params, force=args.force, montecarlo=mc, version=__version__)
     if key is not None:
