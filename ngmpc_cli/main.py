@@ -20,7 +20,7 @@ from ngmpc_jax import controllers
 __all__ = ["main"]
 
 EXIT_USAGE = 2
-TUNED_CONTROLLERS = ["ng-cmpc", "pi", "pfc-o"]   # the controllers `ngmpc tune` tunes
+TUNED_CONTROLLERS = ["ng-cmpc", "cmpc", "pi", "pfc-o"]   # the controllers `ngmpc tune` tunes
 
 # Bounds of the command-line counts; each keeps a run's memory and time bounded.
 SEED_LIMIT = 2**32            # seeds are NumPy SeedSequence / JAX PRNG words: [0, 2^32)
@@ -72,50 +72,58 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="step distance in mm (repeatable; default: experiment.distances_mm)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.add_argument("--trajectory", action="store_true", help="include y_mm and u_pwm arrays in the JSON")
-    _add_out(p, "write trajectories.csv, metrics.json and step_response.png", required=False)
+    _add_out(p, "write trajectories.csv, metrics.json and step_responses.png", required=False)
     p = sub.add_parser("montecarlo", help="robustness Monte Carlo over perturbed plants")
     _add_common(p)
     p.add_argument("--gains", metavar="FILE",
-                   help="take k, e_max, R, alpha and the observer poles from this config (e.g. a tuned.toml)")
+                   help="take k, e_max, R, alpha and the observer poles (or the baseline's parameters) from this "
+                        "config (a tuned.toml, say) or from a gains.json of ngmpc export (checked as ngmpc verify "
+                        "does; FILE ending in .json)")
     p.add_argument("--controller", default="ng-cmpc", choices=[n for n in controllers.names() if n != "mpc"],
                    help="a controller of the registry (its parameters from the config, or from --gains)")
-    p.add_argument("--n", type=int, default=1000,
+    p.add_argument("--n", "--scenarios", dest="n", type=int, default=1000, metavar="N",
                    help=f"number of perturbed scenarios, in [1, {MAX_SCENARIOS:,}] (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws, in [0, 2^32)")
     _add_out(p, "write summary.json, scenarios.csv, histograms.png, envelope.png and failures.png")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host runs; see the README)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("tune", help="gradient-tune k, e_max, R, alpha and the observer poles ([tuning])")
     _add_common(p)
     p.add_argument("--controller", default="ng-cmpc", choices=TUNED_CONTROLLERS,
-                   help="pi (kp, ki) and pfc-o (clrt_s) are tuned with the same batch, objective and optimiser")
+                   help="cmpc (NG-CMPC with k = 0: R, alpha and the observer poles), pi (kp, ki) and pfc-o (clrt_s) "
+                        "are tuned with the same batch, objective and optimiser")
     _add_out(p, "write tuned.toml, history.csv, loss.png, step_responses.png and report.md")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("grid", help="grid or random search of the tuned parameters ([tuning.grid]), Pareto front")
     _add_common(p)
     _add_out(p, "write grid.csv, pareto.csv and pareto.png")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or stage lines on stderr")
 
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
     _add_common(p)
-    _add_out(p, "write gains.json, ngmpc_controller.h/.c, ngmpc_gains.h/.inc and ngmpc_gains.m")
+    _add_out(p, "write gains.json, the C controller (ngmpc_controller.h/.c, ngmpc_gains.h/.inc, ngmpc_valves.h/.c), its "
+             "test harness (main.c, Makefile, ngmpc_test_vectors.h) and the MATLAB/Octave controller (ngmpc_gains.m, "
+             "ngmpc_init.m, ngmpc_step.m, ngmpc_check.m)")
     p.add_argument("--force", action="store_true", help="export an uncertified controller, marked certified: false "
                    "(to replace an output folder, see --overwrite)")
     p.add_argument("--montecarlo", type=int, default=0, metavar="N",
                    help=f"run N perturbed scenarios first (N <= {MAX_SCENARIOS:,}) and record the failure rate "
                         "(default: none)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (with --montecarlo), in [0, 2^32)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar for --montecarlo on stderr")
     p.add_argument("--sign", metavar="KEY", help="sign gains.json with HMAC-SHA256 under the key in this file "
                    "(at least 32 bytes; ngmpc verify --key KEY then requires it)")
 
     p = sub.add_parser("reproduce-paper", help="the paper's Table 2 and Figures 6 and 8 in simulation, claims checked")
     _add_common(p)
-    _add_out(p, "write table2.csv, figure6_knl.png, figure8_step_<mm>.png, report.md, paper_calibrated.toml")
+    _add_out(p, "write table2.csv, figure6_knl.png, figure8_step_<mm>.png, figure8_calibrated_step_<mm>.png, report.md, "
+             "paper_calibrated.toml")
     p.add_argument("--no-tune-baselines", action="store_true",
                    help="run PI and PFC-O with the config's [pi] and [pfc_o] instead of tuning them first")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars or stage lines on stderr")
 
     p = sub.add_parser("identify", help="identify ARX(3) from a measured log (--data), or on the physics plant as the "
                                         "paper did (section 3)")
@@ -136,6 +144,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
     p.add_argument("--key", metavar="KEY", help="require a valid HMAC-SHA256 signature under the key in this file")
+
+    from .run_loop import add_parser as add_run_loop
+
+    add_run_loop(sub, _add_out)
     return parser
 
 
@@ -165,7 +177,7 @@ def _cmd_simulate(args, cfg) -> None:
         return
     print(simulate_text(out, cfg))
     if args.out:
-        print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
+        print(f"wrote {args.out}/trajectories.csv, metrics.json, step_responses.png")
 
 
 def _distributed(args) -> None:
@@ -202,7 +214,7 @@ def _cmd_tune(args, cfg) -> None:
     from ngmpc_jax import __version__
     from ngmpc_jax.io import atomic_dir
 
-    if args.controller != "ng-cmpc":
+    if args.controller in ("pi", "pfc-o"):
         from tuning import baseline_tune
 
         o = baseline_tune.tune_baseline(cfg, args.controller, progress=not args.no_progress)
@@ -211,12 +223,15 @@ def _cmd_tune(args, cfg) -> None:
         print(baseline_tune.summary_line(o, args.out))
         return
     from tuning.report import summary_line, write_tune_outputs
-    from tuning.tune import tune
+    from tuning.tune import cmpc_config, tune
 
+    if args.controller == "cmpc":
+        cfg = cmpc_config(cfg)
     out = tune(cfg, progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     with atomic_dir(args.out) as tmp:
         write_tune_outputs(tmp, out, cfg, __version__)
-    print(summary_line(out, args.out))
+    print(summary_line(out, args.out) + (" (CMPC: nonlinear_gain.k = 0 in tuned.toml, k and e_max not tuned)"
+                                         if args.controller == "cmpc" else ""))
 
 
 def _cmd_grid(args, cfg) -> None:
@@ -242,7 +257,11 @@ def _cmd_export(args, cfg) -> None:
     if args.montecarlo:
         from tuning.montecarlo import run_montecarlo, summarise
 
-        res = run_montecarlo(cfg, params, args.montecarlo, args.seed, progress=False)
+        from ngmpc_jax.config import replace
+
+        # the failure rate only: no envelope trajectories (export writes no plot)
+        res = run_montecarlo(replace(cfg, {"montecarlo.envelope_scenarios": 0}), params, args.montecarlo, args.seed,
+                             progress=not args.no_progress)
         mc = summarise(res, controller="ng-cmpc", config=cfg.source, package_version=__version__)
     doc = gain_document(cfg, params, force=args.force, montecarlo=mc, version=__version__)
     if key is not None:
@@ -260,8 +279,9 @@ def _cmd_reproduce(args, cfg) -> None:
     from ngmpc_jax.io import atomic_dir
     from tuning.reproduce import reproduce_paper, summary_line, write_outputs
 
-    r = reproduce_paper(cfg, tune_baselines=not args.no_tune_baselines,
-                        log=lambda msg: print(f"reproduce-paper: {msg}", file=sys.stderr, flush=True))
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"reproduce-paper: {msg}", file=sys.stderr,
+                                                                          flush=True))
+    r = reproduce_paper(cfg, tune_baselines=not args.no_tune_baselines, log=say, progress=not args.no_progress)
     with atomic_dir(args.out) as tmp:
         write_outputs(tmp, r)
     print(summary_line(r, args.out))
@@ -365,7 +385,7 @@ def _check_with_config(args, cfg) -> None:
                               f"of trajectory, more than simulate keeps ({MAX_TRAJECTORY_SAMPLES:,}); shorten the "
                               "experiment or give fewer distances")
     n_mc = {"montecarlo": getattr(args, "n", 0), "export": getattr(args, "montecarlo", 0),
-            "tune": cfg.tuning.holdout_n if getattr(args, "controller", None) == "ng-cmpc" else 0}.get(args.command, 0)
+            "tune": cfg.tuning.holdout_n if getattr(args, "controller", None) in ("ng-cmpc", "cmpc") else 0}.get(args.command, 0)
     env = min(n_mc, cfg.montecarlo.envelope_scenarios)
     if env and env * n_dist * cfg.steps > MAX_ENVELOPE_VALUES:
         most = max(MAX_ENVELOPE_VALUES // (n_dist * cfg.steps), 0)
@@ -383,6 +403,10 @@ def _run(args) -> int:
     """The command after parsing: checks, then the work; the exit code."""
     if args.command == "verify":  # a gain file, not a config; NumPy and piqp only
         return _run_verify(args.file, args.key)
+    if args.command == "run-loop":  # a gain file, not a config
+        from .run_loop import run
+
+        return run(args)
     from ngmpc_jax.hostdevices import use_host_devices
 
     use_host_devices()

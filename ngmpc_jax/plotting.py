@@ -33,33 +33,65 @@ def _finish_step_figure(fig, ax_y, ax_u, path, title: str) -> None:
 
 
 def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> None:
-    """Position and valve command against time for each distance, as the paper's Figure 8."""
-    fig, (ax_y, ax_u) = _step_figure()
+    """Position and valve command against time for each distance, as the paper's Figure 8, over a
+    zoom on the error r - y: a limit cycle of 1 mm, invisible at the scale of a 150 mm step, shows
+    there (the zoom's scale is set by the error over the second half of the run)."""
+    fig, (ax_y, ax_e, ax_u) = plt.subplots(3, 1, figsize=(8, 7.6), sharex=True,
+                                           gridspec_kw={"height_ratios": [3, 1.6, 1.4]})
+    late = []
     for row in results:
-        y = np.asarray(row["y_mm"])
+        y = np.asarray(row["y_mm"], np.float64)
         t = np.arange(y.size) * Ts
+        e = row["distance_mm"] - y
         line, = ax_y.plot(t, y, label=f"{row['distance_mm']:g} mm")
         ax_y.axhline(row["distance_mm"], color=line.get_color(), lw=0.6, ls="--")
+        ax_e.plot(t, e, color=line.get_color(), lw=0.9)
         ax_u.plot(t, row["u_pwm"], color=line.get_color(), lw=0.8)
+        tail = e[y.size // 2:]
+        late.append(float(np.max(np.abs(tail[np.isfinite(tail)]), initial=0.0)))
     t_end = max(np.asarray(r["y_mm"]).size for r in results) * Ts
     settle = [r["settling_time_s"] for r in results if r["settling_time_s"] is not None]
     ax_y.set_xlim(0, min(t_end, max(3.0, 2.5 * max(settle, default=1.0))))
+    zoom = max(0.05, 1.5 * max(late, default=0.0))
+    ax_e.set_ylim(-zoom, zoom)
+    ax_e.axhline(0.0, color="k", lw=0.6)
+    ax_e.set_ylabel("error r - y [mm]\n(zoom)")
+    ax_e.grid(alpha=0.3)
     _finish_step_figure(fig, ax_y, ax_u, path, title)
 
 
-def plot_histograms(path, metrics: dict, names, title: str) -> None:
-    """One histogram per metric (all scenario-distance pairs with finite values)."""
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3))
-    for ax, name in zip(np.atleast_1d(axes), names):
-        x = np.asarray(metrics[name]).ravel()
-        x = x[np.isfinite(x)]
-        if x.size and np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
-            # (nearly) one value, e.g. max |u| = 255 everywhere: one bar, not 50 bins inside round-off
-            ax.hist(x, bins=1, range=(float(x[0]) - 0.5, float(x[0]) + 0.5), color="tab:blue", alpha=0.8)
-        else:
-            ax.hist(x, bins=50, color="tab:blue", alpha=0.8)
+def plot_histograms(path, metrics: dict, names, title: str, distances=None) -> None:
+    """One panel per metric, one histogram per distance (``metrics[name]`` is ``(n, n_distances)``),
+    over the scenarios with finite values. A metric with one value everywhere (max |u| = 255 when
+    every move saturates) is said in words, not drawn as a bar inside round-off."""
+    names = list(names)
+    cols = 3
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.1 * rows), squeeze=False)
+    first = np.asarray(metrics[names[0]])
+    n_dist = first.shape[1] if first.ndim == 2 else 1
+    labels = [f"{d:g} mm" for d in distances] if distances is not None else [f"distance {j}" for j in range(n_dist)]
+    for ax, name in zip(axes.ravel(), names):
+        X = np.asarray(metrics[name], np.float64).reshape(-1, n_dist)
+        fin = X[np.isfinite(X)]
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
+        if fin.size and np.ptp(fin) <= 1e-9 * max(1.0, float(np.max(np.abs(fin)))):
+            ax.text(0.5, 0.5, f"{float(fin[0]):g} in all {fin.size}\n(scenario, distance) pairs"
+                    + ("" if fin.size == X.size else f"\n({X.size - fin.size} not finite)"), ha="center", va="center",
+                    transform=ax.transAxes, fontsize=11)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
+        bins = np.histogram_bin_edges(fin, bins=40) if fin.size else 10
+        for j in range(n_dist):
+            x = X[:, j][np.isfinite(X[:, j])]
+            ax.hist(x, bins=bins, histtype="step", lw=1.3, color=f"C{j}", label=labels[j])
+        ax.ticklabel_format(axis="x", useOffset=False)
+        ax.set_ylabel("scenarios")
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -89,33 +121,68 @@ def plot_envelope(path, envelope: dict, title: str,
     plt.close(fig)
 
 
-def plot_failures(path, failures: dict, n: int, title: str) -> None:
-    fig, ax = plt.subplots(figsize=(6, 3))
+def plot_failures(path, failures: dict, n: int, title: str, failed: int | None = None) -> None:
+    """Scenarios failing for each reason; ``failed`` (the scenarios failing for any reason) is the
+    first bar. A scenario can fail for several reasons, so the reasons can add up to more."""
+    fig, ax = plt.subplots(figsize=(7, 3.4))
     names = list(failures)
-    ax.bar(names, [failures[k] for k in names], color="tab:red")
-    ax.set_ylabel(f"scenarios (of {n})")
+    counts = [failures[k] for k in names]
+    if failed is None:
+        failed = max(counts, default=0)
+    if failed == 0 and not any(counts):
+        ax.text(0.5, 0.5, f"no failures in {n} scenarios", ha="center", va="center", transform=ax.transAxes,
+                fontsize=13)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    else:
+        ax.bar(["any reason"] + names, [failed] + counts, color=["tab:gray"] + ["tab:red"] * len(names))
+        ax.set_ylabel(f"scenarios (of {n})")
+        ax.tick_params(axis="x", labelsize=8, rotation=15)
+        ax.grid(alpha=0.3, axis="y")
+        ax.set_ylim(0, 1.4 * max([failed] + counts))   # room for the note above the bars
+        ax.text(0.99, 0.95, "a scenario can fail for several reasons:\nthe reasons can add up to more than 'any reason'",
+                ha="right", va="top", transform=ax.transAxes, fontsize=8)
     ax.set_title(title)
-    ax.tick_params(axis="x", labelsize=8)
-    ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_loss(path, losses: np.ndarray, best_restart: int, title: str) -> None:
-    """Objective against step, one line per restart (``losses (steps, restarts)``)."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    """Objective against step, one line per restart (``losses (steps, restarts)``). The axis is set
+    by the best restart and the restarts' starting values; a restart that climbs far above them
+    (a stability penalty running away) leaves the plot, with a note saying where and how high."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
     losses = np.asarray(losses, np.float64)
-    for i in range(losses.shape[1]):
-        ax.plot(np.arange(losses.shape[0]), losses[:, i], lw=2.0 if i == best_restart else 0.9,
-                label=f"restart {i}" + (" (best)" if i == best_restart else ""))
-    ax.set_xlabel("step")
-    ax.set_ylabel("objective")
+    steps = np.arange(losses.shape[0])
     finite = losses[np.isfinite(losses)]
-    if finite.size and finite.min() > 0 and finite.max() / finite.min() > 20:
+    log = bool(finite.size and finite.min() > 0 and finite.max() / finite.min() > 20)
+    keep = np.concatenate([losses[:, best_restart], losses[0]])
+    keep = keep[np.isfinite(keep)]
+    top = None
+    if keep.size:   # a value 100 times the best restart's and the starts' is a runaway; the rest fits
+        runaway = float(np.max(keep)) * (100.0 if log else 3.0)
+        tame = finite[finite <= runaway]
+        top = float(np.max(tame)) * (1.5 if log else 1.05)
+    notes = []
+    for i in range(losses.shape[1]):
+        ax.plot(steps, losses[:, i], lw=2.0 if i == best_restart else 0.9,
+                label=f"restart {i}" + (" (best)" if i == best_restart else ""))
+        col = losses[:, i]
+        out = np.nonzero(np.isfinite(col) & (col > top))[0] if top is not None else []
+        if len(out):
+            notes.append(f"restart {i} leaves the plot at step {out[0]} (up to {np.nanmax(col):.3g})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective" + (" (log scale)" if log else ""))
+    if log:
         ax.set_yscale("log")
+    if top is not None and finite.size:
+        bottom = float(finite.min())
+        ax.set_ylim(bottom / 2 if log else bottom - 0.05 * (top - bottom), top)
+    if notes:
+        ax.text(0.99, 0.97, "\n".join(notes), ha="right", va="top", transform=ax.transAxes, fontsize=8)
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -156,18 +223,26 @@ def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], en
     plt.close(fig)
 
 
-def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str) -> None:
-    """Points in the plane of the first two criteria, coloured by the third, the front ringed:
-    all points (left) and a zoom on the front (right)."""
+def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str, *,
+                best: int | None = None, axis_labels=None) -> None:
+    """Points in the plane of the first two criteria, coloured by the third, the front ringed and
+    ``best`` (the point of least objective) starred: all points (left) and a zoom on the front (right).
+    ``axis_labels``: words for the three criteria (default: their column names)."""
     x, y, c = (np.asarray(points[k], np.float64) for k in labels)
+    words = list(axis_labels or labels)
     ok = np.isfinite(x) & np.isfinite(y)
     f = front & ok
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
     for ax, zoom in zip(axes, (False, True)):
         sc = ax.scatter(x[ok], y[ok], c=c[ok], s=14, cmap="viridis", vmin=0.0, vmax=max(1e-9, float(np.nanmax(c[ok], initial=0.0))))
         ax.scatter(x[f], y[f], s=60, facecolors="none", edgecolors="tab:red", label="Pareto front")
+        if best is not None and ok[best]:
+            ax.scatter([x[best]], [y[best]], marker="*", s=160, color="tab:orange", edgecolors="k", linewidths=0.6,
+                       zorder=5, label="least objective" + ("" if front[best] else " (not on the front)"))
         if zoom and f.any():
             xs, ys = x[f], y[f]
+            if best is not None and ok[best]:
+                xs, ys = np.append(xs, x[best]), np.append(ys, y[best])
             dx = max(xs.max() - xs.min(), 0.05 * max(abs(xs.max()), 1e-3))
             dy = max(ys.max() - ys.min(), 0.05 * max(abs(ys.max()), 1e-3))
             ax.set_xlim(xs.min() - dx, xs.max() + 2 * dx)
@@ -175,11 +250,11 @@ def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, s
             ax.set_title("zoom on the front")
         else:
             ax.set_title(title)
-        ax.set_xlabel(labels[0])
-        ax.set_ylabel(labels[1])
+        ax.set_xlabel(words[0])
+        ax.set_ylabel(words[1])
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.colorbar(sc, ax=axes, label=labels[2])
+    fig.colorbar(sc, ax=axes, label=words[2])
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
