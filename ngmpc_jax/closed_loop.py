@@ -107,7 +107,9 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     """Run ``B = len(distances_mm)`` closed-loop step responses of ``loop``. See the module docstring.
 
     ``devices`` (default: all of ``jax.devices()``) share the scenario axis; the numbers do
-    not depend on how many there are.
+    not depend on how many there are. In a multi-process run (:mod:`ngmpc_jax.distributed`)
+    every process calls this with the same arguments and gets the whole result, gathered from
+    every process's devices (arrays on its own first device, safe to convert to NumPy).
 
     ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with displaced
     poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)`` leaves;
@@ -145,6 +147,8 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         mesh = sharding.batch_mesh(devices)
         args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
     out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"])
+    if not local and sharding.spans_processes(mesh):  # several processes: every one gets every scenario
+        out = sharding.gather(out, mesh)
     return jax.tree.map(lambda x: x[:B], out) if n_pad else out
 
 

@@ -8,8 +8,11 @@ count is padded with copies of its last scenario and the padding is cut off
 afterwards, so results do not depend on the device count.
 
 On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set
-before JAX is imported) makes N host devices, one per core. Several hosts run
-the same program after ``jax.distributed.initialize()``.
+before JAX is imported) makes N host devices, one per core. Several processes
+(hosts) run the same program after ``jax.distributed.initialize()``
+(:mod:`ngmpc_jax.distributed`): the mesh then holds every process's devices, each
+process computes its devices' slices, and :func:`gather` gives every process the
+whole result before anything converts it to NumPy.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate"]
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "spans_processes", "gather"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -45,3 +48,19 @@ def shard_batch(tree, mesh: Mesh):
 def replicate(tree, mesh: Mesh):
     """Place every leaf of ``tree`` whole on every device of ``mesh``."""
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def spans_processes(mesh: Mesh) -> bool:
+    """Whether ``mesh`` holds devices of other processes (a multi-process run)."""
+    me = jax.process_index()
+    return any(d.process_index != me for d in mesh.devices.flat)
+
+
+def gather(tree, mesh: Mesh):
+    """Every leaf of ``tree`` (arrays sharded over ``mesh``) whole on this process's first device.
+
+    One all-gather program for the whole tree (over gloo on CPUs, NCCL on GPUs); the values are
+    copied, not recomputed, so the numbers are those of a single-process run.
+    """
+    full = jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))(tree)
+    return jax.tree.map(lambda x: x.addressable_data(0), full)
