@@ -12,7 +12,10 @@ plant and ``tuning.n_plants`` perturbed ones at every distance) and scored with
   ``montecarlo.overshoot_limit_pct``, ``|u|`` above the limit, hunting).
 
 Points are evaluated in chunks of ``tuning.grid.chunk_size`` (``vmap`` over points, the
-scenarios inside), one compiled program for all chunks. The Pareto front is the set of
+scenarios inside), one compiled program for all chunks. In a multi-process run (``ngmpc grid
+--distributed``) process ``i`` of ``n`` evaluates chunks ``i, i + n, i + 2n, ...`` on its own
+devices and the chunks' scores are all-gathered; every chunk is the same computation as in one
+process, so ``grid.csv`` is the same file (a grid of fewer than ``n`` chunks leaves processes idle). The Pareto front is the set of
 points that no other point beats on all of (p95 settling time, p95 overshoot, failure
 rate) while being strictly better on one.
 """
@@ -32,6 +35,7 @@ import numpy as np
 
 from ngmpc_jax.config import Config, ConfigError
 from ngmpc_jax.design import Params
+from ngmpc_jax.distributed import allgather, process_info
 from ngmpc_jax.metrics import failure_reasons
 
 from .problem import TuningProblem, make_problem
@@ -156,17 +160,21 @@ def grid_search(cfg: Config, *, progress: bool = True, n_plants: int | None = No
     chunk = min(cfg.tuning.grid.chunk_size, P)
     run = _evaluator(prob)
     data = prob.data()
-    cols: dict = {}
-    with tqdm(total=P, desc="grid", unit="point", disable=not progress, leave=False) as bar:
-        for start in range(0, P, chunk):
-            stop = min(P, start + chunk)
-            idx = np.minimum(np.arange(start, start + chunk), P - 1)   # pad the last chunk: one compile
+    n_chunks = -(-P // chunk)
+    me, n_proc = process_info()
+    mine = list(range(me, n_chunks, n_proc))          # this process's chunks (all of them in one process)
+    per = -(-n_chunks // n_proc)                      # chunks per process, the last ones padded
+    scores = np.full((per, len(SCORES), chunk), np.nan)
+    with tqdm(total=len(mine) * chunk, desc="grid", unit="point", disable=not progress, leave=False) as bar:
+        for j, c in enumerate(mine):
+            idx = np.minimum(np.arange(c * chunk, (c + 1) * chunk), P - 1)   # pad the last chunk: one compile
             out = run(jax.tree.map(lambda x: x[idx], params), data)
-            for k, v in out.items():
-                cols.setdefault(k, []).append(np.asarray(v, np.float64)[: stop - start])
-            bar.update(stop - start)
+            scores[j] = np.stack([np.asarray(out[k], np.float64) for k in SCORES])
+            bar.update(chunk)
+    every = allgather(scores)                         # (processes, per, scores, chunk); chunk c at [c % n, c // n]
+    flat = np.concatenate([every[c % n_proc, c // n_proc] for c in range(n_chunks)], axis=1)[:, :P]
     columns = {name: np.asarray(v) for name, v in pts.items()}
-    columns.update({k: np.concatenate(cols[k]) for k in SCORES})
+    columns.update({k: flat[i] for i, k in enumerate(SCORES)})
     front = pareto_front(np.stack([columns[c] for c in CRITERIA], axis=1))
     return GridResult(list(pts), columns, front, CRITERIA, P, prob.batch.size, time.perf_counter() - t0,
                       cfg.tuning.grid.mode)

@@ -11,7 +11,11 @@ have several reasons.
 Metrics percentiles are over all (scenario, distance) pairs with finite values.
 
 Chunks of ``montecarlo.chunk_size`` scenarios keep memory bounded; each chunk's
-batch (chunk x distances) is sharded over all devices by the rollout.
+batch (chunk x distances) is sharded over all devices by the rollout. In a multi-process
+run (``ngmpc montecarlo --distributed``, :mod:`ngmpc_jax.distributed`) every process draws
+the same scenarios, computes its devices' share of each chunk, and receives the whole
+chunk's results from the rollout (gathered across processes) before they become NumPy
+arrays; the numbers are those of one process.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ class MonteCarloResult:
     wall_s: float
     devices: int
     steps: int
+    processes: int = 1
 
 
 def _run_chunk(cfg, loop, params, scen, offset, dist, pstatic):
@@ -106,7 +111,7 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
             p5, p50, p95 = np.percentile(ys[:, j], [5, 50, 95], axis=0)
             envelope[float(r)] = (t, p5, p50, p95)
     return MonteCarloResult(scen, dist, metrics, reasons, envelope, time.perf_counter() - t0, len(jax.devices()),
-                            cfg.steps)
+                            cfg.steps, jax.process_count())
 
 
 def _stats(x: np.ndarray) -> dict:
@@ -125,6 +130,7 @@ def summarise(res: MonteCarloResult, *, controller: str, config: str, package_ve
         "n_scenarios": int(res.scenarios.n),
         "seed": int(res.scenarios.seed),
         "devices": int(res.devices),
+        "processes": int(res.processes),
         "controller": controller,
         "distances_mm": [float(x) for x in res.distances_mm],
         "failure_rate": float(np.mean(failed)) if res.scenarios.n else 0.0,
@@ -181,6 +187,7 @@ def summary_line(res: MonteCarloResult, summary: dict, out_dir: str) -> str:
     m = summary["metrics"]
     counts = ", ".join(f"{k} {summary['failures'][k]}" for k in FAILURE_REASONS)
     fmt = lambda d: "n/a" if d["p50"] is None else f"{d['p50']:.3f} (p95 {d['p95']:.3f})"  # noqa: E731
-    return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {summary['devices']} device(s) in "
+    on = f"{summary['devices']} device(s)" + (f" of {res.processes} processes" if res.processes > 1 else "")
+    return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {on} in "
             f"{res.wall_s:.1f} s: failure rate {100 * summary['failure_rate']:.2f} % ({counts}); "
             f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} %. Wrote {out_dir}/")
