@@ -17,6 +17,8 @@ import threading
 
 from ngmpc_jax import controllers
 
+from . import multihost
+
 __all__ = ["main"]
 
 EXIT_USAGE = 2
@@ -83,8 +85,7 @@ def _build_parser() -> argparse.ArgumentParser:
                    help=f"number of perturbed scenarios, in [1, {MAX_SCENARIOS:,}] (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws, in [0, 2^32)")
     _add_out(p, "write summary.json, scenarios.csv, histograms.png, envelope.png and failures.png")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-host runs; see the README)")
+    multihost.add_flags(p)
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("tune", help="gradient-tune k, e_max, R, alpha and the observer poles ([tuning])")
@@ -97,6 +98,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("grid", help="grid or random search of the tuned parameters ([tuning.grid]), Pareto front")
     _add_common(p)
     _add_out(p, "write grid.csv, pareto.csv and pareto.png")
+    multihost.add_flags(p)
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("export", help="write the certified gain file, generated C and MATLAB for the rig")
@@ -161,19 +163,19 @@ def _cmd_simulate(args, cfg) -> None:
         print(f"wrote {args.out}/trajectories.csv, metrics.json, step_response.png")
 
 
-def _distributed(args) -> None:
-    if not args.distributed:
-        return
-    import jax
+def _main_process(args) -> bool:
+    """Whether this process writes and prints (always, unless one of several with --distributed)."""
+    run = getattr(args, "run", None)
+    return run is None or run.is_main
 
-    from ngmpc_jax.config import ConfigError
 
-    try:
-        jax.distributed.initialize()
-    except Exception as exc:  # noqa: BLE001  (any failure here is the user's set-up)
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"--distributed: jax.distributed.initialize() failed: {msg} "
-                          "(set the coordinator address, process count and id; see the README)") from None
+def _say(args, line: str) -> None:
+    """Print the summary line: process 0 only (with its standard output back)."""
+    run = getattr(args, "run", None)
+    if run is not None:
+        run.speak()
+    if _main_process(args):
+        print(line)
 
 
 def _cmd_montecarlo(args, cfg) -> None:
@@ -182,13 +184,16 @@ def _cmd_montecarlo(args, cfg) -> None:
     from ngmpc_jax.io import atomic_dir
     from tuning.montecarlo import run_montecarlo, summarise, summary_line, write_outputs
 
-    _distributed(args)
+    main = _main_process(args)
     params = controller_params(cfg, args.controller, args.gains)
-    res = run_montecarlo(cfg, params, args.n, args.seed, progress=not args.no_progress, controller=args.controller)
+    res = run_montecarlo(cfg, params, args.n, args.seed, progress=main and not args.no_progress,
+                         controller=args.controller)
+    if not main:
+        return
     summary = summarise(res, controller=args.controller, config=cfg.source, package_version=__version__)
-    with atomic_dir(args.out) as tmp:
+    with atomic_dir(args.out, command=args.command, overwrite=args.overwrite) as tmp:
         write_outputs(tmp, res, summary, cfg)
-    print(summary_line(res, summary, args.out))
+    _say(args, summary_line(res, summary, args.out))
 
 
 def _cmd_tune(args, cfg) -> None:
@@ -216,10 +221,13 @@ def _cmd_grid(args, cfg) -> None:
     from ngmpc_jax.io import atomic_dir
     from tuning.grid import grid_search, summary_line, write_outputs
 
-    res = grid_search(cfg, progress=not args.no_progress)
-    with atomic_dir(args.out) as tmp:
+    main = _main_process(args)
+    res = grid_search(cfg, progress=main and not args.no_progress)
+    if not main:
+        return
+    with atomic_dir(args.out, command=args.command, overwrite=args.overwrite) as tmp:
         write_outputs(tmp, res, cfg)
-    print(summary_line(res, args.out))
+    _say(args, summary_line(res, args.out))
 
 
 def _cmd_export(args, cfg) -> None:
@@ -305,8 +313,9 @@ def _verify(path: str, key_path: str | None = None) -> int:
     return 0
 
 
-def _check_flags(args) -> None:
-    """The flags, before the config is read and before any work: ConfigError naming the flag."""
+def _check_flags(args):
+    """The flags, before the config is read and before any work: ConfigError (SettingError) naming the flag
+    (or the variable). Returns the distributed settings, or None without ``--distributed``."""
     from ngmpc_jax.config import ConfigError
 
     seed = getattr(args, "seed", None)
@@ -327,6 +336,7 @@ def _check_flags(args) -> None:
 
     if args.command == "simulate" and args.distances and len(args.distances) > DISTANCES_MAX:
         raise ConfigError(f"--distance may be given at most {DISTANCES_MAX} times, got {len(args.distances)}")
+    return multihost.check_flags(args) if args.command in multihost.DISTRIBUTED_COMMANDS else None
 
 
 def _check_with_config(args, cfg) -> None:
@@ -363,27 +373,53 @@ def _run(args) -> int:
 
     use_host_devices()
     from ngmpc_jax.config import ConfigError, load_config, plant_warnings
+    from ngmpc_jax.distributed import SettingError
     from ngmpc_jax.io import OutputError, reserve
 
-    out = None
+    out = run = None
+    rc, line = 0, ""
     try:
-        _check_flags(args)
+        settings = _check_flags(args)
         cfg = load_config(args.config, args.overrides)
         _check_with_config(args, cfg)
-        if getattr(args, "out", None) is not None:  # checked and its temporary folder made before the work
-            out = reserve(args.out, command=args.command, overwrite=args.overwrite)
+        if settings is not None:  # several processes: connected before anything touches a device
+            run = args.run = multihost.Run(settings, f"ngmpc {args.command}")
+        start_error = None
+        if getattr(args, "out", None) is not None and _main_process(args):  # checked, and its temporary
+            try:                                                             # folder made, before the work
+                out = reserve(args.out, command=args.command, overwrite=args.overwrite)
+                if run is not None:  # made again to write: a process 0 killed while computing leaves nothing
+                    out.discard()
+                    out = None
+            except OutputError as exc:
+                if run is None:
+                    raise
+                start_error = _one_line(exc)
+        if run is not None:
+            run.agree(start_error)
         _COMMANDS[args.command](args, cfg)
-    except (ConfigError, OutputError) as exc:
-        print(f"ngmpc {args.command}: error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_USAGE
+    except (ConfigError, OutputError, SettingError) as exc:
+        line = _one_line(exc)
+        print(f"ngmpc {args.command}: error: {line}", file=sys.stderr)
+        rc = EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"ngmpc {args.command}: interrupted (SIGINT)", file=sys.stderr)
-        return 130
+        line = "interrupted (SIGINT)"
+        print(f"ngmpc {args.command}: {line}", file=sys.stderr)
+        rc = 130
+    except Exception as exc:
+        if run is None:
+            raise
+        run.fail(exc)  # one line, the others told, exit 1 (never returns)
     finally:
         if out is not None and not out.committed:
             out.discard()
-    for w in plant_warnings(cfg):  # after the work: a failed command prints its one error line only
-        print(f"ngmpc {args.command}: warning: {w}", file=sys.stderr)
+    if run is not None:
+        rc = run.end(rc, line)  # a failed run leaves here, a successful one shuts down with the others
+    if rc:
+        return rc
+    if _main_process(args):
+        for w in plant_warnings(cfg):  # after the work: a failed command prints its one error line only
+            print(f"ngmpc {args.command}: warning: {w}", file=sys.stderr)
     return 0
 
 
