@@ -92,6 +92,7 @@ class Run:
 
         cleanup_all()
         if line is not None:
+            _close_progress_bars()  # the watchdog's line must not land at the end of a bar's line
             print(f"{self.label}: error: {line}", file=sys.stderr, flush=True)
 
     def agree(self, error: str | None) -> None:
@@ -121,3 +122,15 @@ class Run:
         first = s.splitlines()[0] if s else type(exc).__name__
         self.session.die(1, f"the run failed ({type(exc).__name__}: {first}); another process has most likely "
                             "stopped; nothing was written")
+
+
+def _close_progress_bars() -> None:
+    """Close (and, with ``leave=False``, clear) any progress bar still on the terminal: a line
+    printed from another thread (the watchdog) then starts at the beginning of a line."""
+    try:
+        from tqdm import tqdm
+
+        for bar in list(getattr(tqdm, "_instances", ())):
+            bar.close()
+    except Exception:  # noqa: BLE001  (the process is leaving; a bar left on screen is cosmetic)
+        pass
