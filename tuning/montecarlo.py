@@ -13,7 +13,11 @@ over the distances) and per distance (``metrics_by_distance``). Values computed 
 (``montecarlo.dtype``) are written to 6 significant digits, float32's precision.
 
 Chunks of ``montecarlo.chunk_size`` scenarios keep memory bounded; each chunk's
-batch (chunk x distances) is sharded over all devices by the rollout.
+batch (chunk x distances) is sharded over all devices by the rollout. In a multi-process
+run (``ngmpc montecarlo --distributed``, :mod:`ngmpc_jax.distributed`) every process draws
+the same scenarios, computes its devices' share of each chunk, and receives the whole
+chunk's results from the rollout (gathered across processes) before they become NumPy
+arrays; the numbers are those of one process.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ class MonteCarloResult:
     steps: int
     dtype: str = "float64"   # the controller arithmetic of the metrics (montecarlo.dtype)
     plant_kind: str = "arx"
+    processes: int = 1
 
 
 def _run_chunk(cfg, loop, params, scen, offset, dist, pstatic):
@@ -120,7 +125,7 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
             envelope[float(r)] = (t, p5, p50, p95)
     say(f"done in {time.perf_counter() - t0:.1f} s")
     return MonteCarloResult(scen, dist, metrics, reasons, envelope, time.perf_counter() - t0, len(jax.devices()),
-                            cfg.steps, cfg.montecarlo.dtype, cfg.plant.kind)
+                            cfg.steps, cfg.montecarlo.dtype, cfg.plant.kind, jax.process_count())
 
 
 def shown(x: float, dtype: str) -> float:
@@ -147,6 +152,7 @@ def summarise(res: MonteCarloResult, *, controller: str, config: str, package_ve
         "n_scenarios": int(res.scenarios.n),
         "seed": int(res.scenarios.seed),
         "devices": int(res.devices),
+        "processes": int(res.processes),
         "controller": controller,
         "distances_mm": [float(x) for x in res.distances_mm],
         "failure_rate": float(np.mean(failed)) if res.scenarios.n else 0.0,
@@ -216,7 +222,8 @@ def summary_line(res: MonteCarloResult, summary: dict, out_dir: str) -> str:
     m = summary["metrics"]
     counts = ", ".join(f"{k} {summary['failures'][k]}" for k in FAILURE_REASONS)
     fmt = lambda d: "n/a" if d["p50"] is None else f"{d['p50']:.3f} (p95 {d['p95']:.3f})"  # noqa: E731
-    return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {summary['devices']} device(s) in "
+    on = f"{summary['devices']} device(s)" + (f" of {res.processes} processes" if res.processes > 1 else "")
+    return (f"{res.scenarios.n} scenarios x {len(res.distances_mm)} distances on {on} in "
             f"{res.wall_s:.1f} s: failure rate {100 * summary['failure_rate']:.2f} % ({counts}); "
             f"settling {fmt(m['settling_time_s'])} s, overshoot {fmt(m['overshoot_pct'])} % (p50 and p95 pooled over "
             f"the distances; per distance in summary.json). Wrote {out_dir}/")
