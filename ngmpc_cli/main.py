@@ -143,6 +143,17 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train", type=float, default=0.7,
                    help="share of the log fitted; the rest validates (default 0.7, in [0.3, 0.9])")
 
+    p = sub.add_parser("compare", help="measured closed-loop step responses (a step log) against the simulation of "
+                                       "the same steps with the same controller")
+    _add_common(p)
+    p.add_argument("--measured", required=True, metavar="STEPS.csv",
+                   help="the step log: columns experiment,time_s,r_mm,y_mm,u_pwm (what ngmpc run-loop writes)")
+    p.add_argument("--gains", metavar="FILE", help="the controller's parameters from this tuned config or gains.json "
+                   "(default: the config's)")
+    p.add_argument("--controller", default="ng-cmpc", choices=[n for n in controllers.names() if n != "mpc"],
+                   help="the controller that ran on the rig (default ng-cmpc)")
+    _add_out(p, "write compare.csv, compare.json and compare_<experiment>.png")
+
     p = sub.add_parser("verify", help="check a gain file (schema, checksum, shapes, certification) and replay it")
     p.add_argument("file", help="gains.json")
     p.add_argument("--key", metavar="KEY", help="require a valid HMAC-SHA256 signature under the key in this file")
@@ -329,7 +340,21 @@ def _cmd_identify_log(args, cfg) -> None:
     print(rig_log.summary_line(idf, args.out))
 
 
-_COMMANDS = {"identify": _cmd_identify, "design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
+def _cmd_compare(args, cfg) -> None:
+    from ngmpc_jax.compare import compare, summary_line, write_outputs
+    from ngmpc_jax.experiment import controller_params
+    from ngmpc_jax.io import atomic_dir
+    from ngmpc_jax.logs import read_steps_csv
+
+    params = controller_params(cfg, args.controller, args.gains)
+    res = compare(cfg, read_steps_csv(args.measured), controller=args.controller, params=params,
+                  source=args.measured)
+    with atomic_dir(args.out) as tmp:
+        write_outputs(tmp, res, cfg, args.measured)
+    print(summary_line(res, args.out))
+
+
+_COMMANDS = {"compare": _cmd_compare, "identify": _cmd_identify, "design": _cmd_design, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
              "tune": _cmd_tune, "grid": _cmd_grid, "export": _cmd_export, "reproduce-paper": _cmd_reproduce}
 
 

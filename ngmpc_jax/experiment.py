@@ -101,7 +101,7 @@ def _finite_or_none(v: float):
 
 
 def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
-             trajectories: bool = False, engine: str = "jax") -> dict:
+             trajectories: bool = False, engine: str = "jax", params=None) -> dict:
     """Run the step experiments; JSON-ready ``{"controller", "results": [...]}``.
 
     ``controller`` is a name of the registry (:mod:`ngmpc_jax.controllers`).
@@ -124,7 +124,8 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
                               f"not {controller}")
         return _simulate_realtime(cfg, ctrl, dist, trajectories)
     loop = LoopSpec.from_config(cfg, ctrl, trajectories=trajectories)
-    res = rollout(loop, ctrl.params(cfg), jnp.asarray(dist, jnp.float64), simulated_plant(cfg),
+    res = rollout(loop, ctrl.params(cfg) if params is None else params, jnp.asarray(dist, jnp.float64),
+                  simulated_plant(cfg),
                   plant_from_config(cfg.plant))
     results = []
     for i, r in enumerate(dist):

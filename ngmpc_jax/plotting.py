@@ -301,3 +301,28 @@ def plot_identification(path, Ts: float, u, y, y_sim, title: str) -> None:
     ax_y.plot(t, y_sim, color="tab:orange", lw=1.0, label="identified ARX(3), simulated")
     ax_u.step(t, u, where="post", color="k", lw=0.8)
     _finish_step_figure(fig, ax_y, ax_u, path, title)
+
+
+def plot_compare(path, t, r, y_meas, u_meas, y_sim, u_sim, title: str) -> None:
+    """A measured step response over the simulated one, the valve commands, and the position error."""
+    fig, (ax_y, ax_u, ax_e) = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True,
+                                          gridspec_kw={"height_ratios": [3, 1.4, 1.4]})
+    ax_y.plot(t, r, color="0.5", lw=0.8, ls="--", label="reference")
+    ax_y.plot(t, y_meas, color="tab:blue", lw=1.2, label="measured")
+    ax_y.plot(t, y_sim, color="tab:orange", lw=1.0, label="simulated")
+    ax_u.step(t, u_meas, where="post", color="tab:blue", lw=0.8, label="measured")
+    ax_u.step(t, u_sim, where="post", color="tab:orange", lw=0.8, label="simulated")
+    ax_u.legend(loc="upper right", fontsize=8)
+    ax_e.plot(t, np.asarray(y_meas) - np.asarray(y_sim), color="k", lw=0.8)
+    ax_e.set_ylabel("measured - simulated [mm]")
+    ax_e.set_xlabel("time [s]")
+    ax_e.grid(alpha=0.3)
+    ax_y.set_ylabel("position y [mm]")
+    ax_y.set_title(title)
+    ax_y.legend(loc="lower right")
+    ax_y.grid(alpha=0.3)
+    ax_u.set_ylabel("u [PWM counts]")
+    ax_u.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
