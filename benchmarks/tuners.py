@@ -4,8 +4,11 @@
 
 Every method minimises the same objective on the same scenario batch
 (``tuning.problem.make_problem(cfg).loss``: the robust objective of ``ngmpc tune``) over the
-same tuned numbers, and only certified points count. Wall time runs from the method's start,
-its compilation included; each method gets the budget alone, one after the other.
+same tuned numbers, and only certified points count. Wall time runs from the method's start;
+each evaluator (one candidate for the peers, a generation for the population) is compiled once
+per process before any clock starts, and its compile time is reported apart (``compile_s``);
+the hybrid's gradient step compiles inside its budget. Each method gets the budget alone,
+one after the other.
 
 * ``population`` and ``hybrid``: this project's (:mod:`tuning.population`; the hybrid spends
   half the budget on the population search, then refines with gradients);
@@ -57,7 +60,14 @@ class Recorder:
         return self.budget_s - (time.perf_counter() - self.t0)
 
 
+COMPILE_S: dict = {}    # what each evaluator's compilation took (outside every budget)
+_CACHE: dict = {}
+
+
 def _single(prob):
+    """One candidate at a time, jitted and compiled once per process (before any clock starts)."""
+    if ("single", id(prob)) in _CACHE:
+        return _CACHE["single", id(prob)]
     import jax
 
     f = jax.jit(prob.loss)
@@ -67,7 +77,26 @@ def _single(prob):
         loss, terms = f(theta, data)
         return float(loss), bool(prob.certified(terms))
 
+    t = time.perf_counter()
+    evaluate(prob.theta0())
+    COMPILE_S["one candidate"] = time.perf_counter() - t
+    _CACHE["single", id(prob)] = evaluate
     return evaluate
+
+
+def _batched(prob, popsize: int):
+    """The population's batched evaluator, compiled once per process for ``popsize`` candidates."""
+    if ("batch", id(prob), popsize) in _CACHE:
+        return _CACHE["batch", id(prob), popsize]
+    from tuning.population import batched_loss, flatten, unflatten
+
+    run = batched_loss(prob.loss, prob.certified)
+    th = prob.theta0()
+    t = time.perf_counter()
+    np.asarray(run(unflatten(np.tile(flatten(th), (popsize, 1)), th), prob.data())[0])
+    COMPILE_S[f"{popsize} candidates"] = time.perf_counter() - t
+    _CACHE["batch", id(prob), popsize] = run
+    return run
 
 
 def _parts(prob) -> list:
@@ -107,7 +136,6 @@ def _random_part(prob, rng):
 def run_random(prob, rec: Recorder, seed: int) -> None:
     ev = _single(prob)
     rng = np.random.default_rng(seed)
-    ev(prob.theta0())   # compile (counted)
     while rec.left() > 0:
         try:
             theta = _random_point(prob, rng)
@@ -204,7 +232,7 @@ def run_ours(prob, cfg, rec: Recorder, method: str, seed: int) -> None:
     pop = population_search(prob.loss, prob.certified, theta0, data, popsize=t.population, generations=10**6,
                             sigma0=t.sigma0, seed=seed, budget_s=share, keep=s.restarts,
                             explore=uniform_explorer(theta0), explore_generations=t.explore_generations,
-                            on_generation=lambda h: rec.add(h["best_loss"], math.isfinite(h["best_loss"]), n=t.population))
+                            evaluate=_batched(prob, t.population), on_generation=lambda h: rec.add(h["best_loss"], math.isfinite(h["best_loss"]), n=t.population))
     if method == "population" or rec.left() <= 0:
         return
     from tuning.population import unflatten
@@ -232,8 +260,8 @@ def main(argv=None) -> int:
                          "(tuning.schedule; 8 numbers per group)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.schedule > 1 and {"gradient", "hybrid"} & set(args.methods):
-        ap.error("--schedule: the gradient and hybrid methods take one parameter set only")
+    if args.schedule > 1 and "gradient" in args.methods:
+        ap.error("--schedule: the gradient method's random restarts take one parameter set only (use hybrid)")
 
     from ngmpc_jax.hostdevices import use_host_devices
 
@@ -250,6 +278,10 @@ def main(argv=None) -> int:
     curves = {m: {} for m in args.methods}
     for seed in args.seeds:
         for m in args.methods:
+            if m in ("hybrid", "population"):   # compiled before the clock starts, as the peers' evaluator
+                _batched(prob, cfg.tuning.population)
+            elif m != "gradient":
+                _single(prob)
             rec = Recorder(args.budget_s)
             if m in ("hybrid", "population", "gradient"):
                 run_ours(prob, cfg, rec, m, seed)
@@ -261,7 +293,7 @@ def main(argv=None) -> int:
     summary = _summarise(curves, args.marks)
     out = {"benchmark": "tuners", "config": args.config, "overrides": args.overrides, "schedule_groups": args.schedule,
            "n_numbers": n, "budget_s": args.budget_s,
-           "seeds": args.seeds, "summary": summary, **machine()}
+           "seeds": args.seeds, "compile_s": COMPILE_S, "summary": summary, **machine()}
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "tuners.json").write_text(json.dumps({**out, "curves": curves}))
@@ -311,7 +343,7 @@ def _plot(path, curves, title) -> None:
         med = np.median(vals, axis=0)
         ax.plot(grid, med - floor + 1e-6, label=m, lw=2.0 if m in ("hybrid", "population", "gradient") else 1.2)
     ax.set_yscale("log")
-    ax.set_xlabel("wall time [s] (compilation included)")
+    ax.set_xlabel("wall time [s] (each evaluator compiled beforehand)")
     ax.set_ylabel(f"best certified objective - {floor:.6g}")
     ax.set_title(title + " (median over seeds)")
     ax.grid(alpha=0.3, which="both")

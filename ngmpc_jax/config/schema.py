@@ -352,9 +352,9 @@ class TuningConfig:
                         "gradient (optax from the start and random restarts), population (CMA-ES, each generation one "
                         "batched rollout) or hybrid (population, then gradient from its best candidates); the default "
                         "won benchmarks/tuners.py (docs/performance.md)"))
-    population: int = field(default=48, metadata=meta("[4, 4096]", "", "candidates per generation (population and "
+    population: int = field(default=24, metadata=meta("[4, 4096]", "", "candidates per generation (population and "
                                                       "hybrid)"))
-    generations: int = field(default=20, metadata=meta("[1, 100000]", "", "generations of the population search"))
+    generations: int = field(default=40, metadata=meta("[1, 100000]", "", "generations of the population search"))
     sigma0: float = field(default=1.0, metadata=meta("> 0", "", "initial step size of the population search, in "
                                                      "theta units"))
     explore_generations: int = field(default=2, metadata=meta("[0, 100000]", "", "first generations drawn over the "
