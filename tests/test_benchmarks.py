@@ -90,22 +90,58 @@ def test_export_benchmark_smoke():
         assert case["c_ns_per_step"] > 0 and case["verify_s"] > 0 and case["samples"] >= 1000
 
 
-def test_c_loop_benchmark_matches_the_jax_rollout():
-    """The hand-written C yardstick computes the same loop: its batch means of overshoot and
-    settling time equal the JAX rollout's (float64 both)."""
+# (rel, abs) per metric: float64 to rounding; float32 to its resolution at r <= 200 mm
+# (e_ss and peak-to-peak are differences of ~1e-3 mm between numbers of ~100 mm).
+_C_TOL = {"float64": {"rise_time_s": (1e-9, 1e-12), "settling_time_s": (1e-12, 1e-12), "overshoot_pct": (1e-9, 1e-10),
+                      "steady_state_error_mm": (0, 1e-8), "max_abs_u_pwm": (1e-9, 0), "peak_to_peak_mm": (0, 1e-8)},
+          "float32": {"rise_time_s": (1e-5, 1e-6), "settling_time_s": (1e-6, 1e-7), "overshoot_pct": (0, 1e-3),
+                      "steady_state_error_mm": (0, 1e-4), "max_abs_u_pwm": (1e-6, 0), "peak_to_peak_mm": (0, 2e-4)}}
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dense", [False, True])
+def test_c_loop_matches_the_jax_rollout_per_scenario(dtype, dense):
+    """The C yardstick computes the same loop: every exact metric of every scenario equals the
+    JAX rollout's (same controller dtype, float64 plant in both), and gcc vectorised its
+    per-scenario loop, cosh included (a loop that calls a scalar cosh is not vectorised)."""
+    import numpy as np
+
+    import ngmpc_jax as ng
+    from benchmarks.c_loop import METRICS, run_c_loop
+
+    B, T = 40, 300
+    out = run_c_loop(str(ROOT / "configs" / "paper.toml"), B, T, 1, dtype, dense, per_scenario=True)
+    assert out["vectorised"] and out["vector_bytes"] >= 16, out["gcc_vec_report"]
+    assert out["simd_cosh"], "the binary calls no libmvec cosh"
+    cfg = ng.load_config(ROOT / "configs" / "paper.toml")
+    dist = np.linspace(5.0, cfg.plant.stroke_mm, B)
+    r = ng.rollout(ng.LoopSpec.from_config(cfg, steps=T, smooth=False, dtype=dtype), ng.params_from_config(cfg),
+                   dist, ng.plant_from_config(cfg.plant))
+    for name in METRICS:
+        want = np.asarray(getattr(r.metrics, name), np.float64)
+        rel, abs_ = _C_TOL[dtype][name]
+        np.testing.assert_allclose(out["metrics"][name], want, rtol=rel, atol=abs_, equal_nan=True, err_msg=name)
+    assert np.isnan(r.metrics.settling_time_s).sum() < B  # the comparison is not all-nan
+    assert np.ptp(out["metrics"]["overshoot_pct"]) > 0
+
+
+def test_c_loop_benchmark_cli():
+    """The CLI prints one JSON line whose batch means equal the JAX rollout's and which says
+    the loop was vectorised."""
     import numpy as np
 
     import ngmpc_jax as ng
 
     out = bench("c_loop", "--batch", 40, "--steps", 300, "--repeats", 1, "--dtype", "float64")
+    assert out["vectorised"] and out["simd_cosh"] and out["dtype"] == "float64" and not out["dense"]
     cfg = ng.load_config(ROOT / "configs" / "paper.toml")
     dist = np.linspace(5.0, cfg.plant.stroke_mm, 40)
     r = ng.rollout(ng.LoopSpec.from_config(cfg, steps=300, smooth=False, dtype="float64"), ng.params_from_config(cfg),
                    dist, ng.plant_from_config(cfg.plant))
     ts = np.asarray(r.metrics.settling_time_s)
-    assert out["mean_overshoot_pct"] == pytest.approx(float(np.mean(r.metrics.overshoot_pct)), rel=1e-6)
-    assert out["mean_settling_s"] == pytest.approx(float(np.mean(np.where(np.isnan(ts), -1.0, ts))), rel=1e-6)
-    assert out["scenario_steps_per_s"] > 0 and out["threads"] >= 1
+    assert out["mean_overshoot_pct"] == pytest.approx(float(np.mean(r.metrics.overshoot_pct)), rel=1e-9)
+    assert out["mean_settling_s"] == pytest.approx(float(np.mean(np.where(np.isnan(ts), -1.0, ts))), rel=1e-12)
+    assert out["scenario_steps_per_s"] > 0 and out["threads"] >= 1 and len(out["times_s"]) == 1
 
 
 def test_numpy_loop_benchmark_smoke():
