@@ -144,6 +144,12 @@ def test_c_loop_benchmark_cli():
     assert out["scenario_steps_per_s"] > 0 and out["threads"] >= 1 and len(out["times_s"]) == 1
 
 
+def test_loop_profile_smoke():
+    out = bench("loop_profile", "--batch", 16, "--steps", 10)
+    assert out["kernels_per_sample"] >= 1 and out["ops_per_scenario_step"] >= out["kernels_per_sample"]
+    assert len(out["ops_per_kernel"]) == out["kernels_per_sample"]
+
+
 def test_numpy_loop_benchmark_smoke():
     out = bench("numpy_loop", "--steps", 60)
     assert out["steps"] == 60 and out["steps_per_s"] > 0 and 0 < out["qp_fraction"] < 1

@@ -1,0 +1,79 @@
+"""What XLA makes of the rollout's scanned body on this backend: kernels and work per sample.
+
+    python -m benchmarks.loop_profile --json
+
+Compiles one small rollout (``--batch`` scenarios, ``--steps`` samples, one device) with
+``XLA_FLAGS=--xla_dump_to`` and reads the optimised HLO of the scan's while body (the
+largest one): how many ``(B,)``-array kernels (fusions) and buffer copies it runs per
+sample, and the elementwise instructions inside those kernels (parameters, constants,
+broadcasts, bitcasts and tuple accesses not counted), i.e. the work per scenario-step,
+to compare with the ~80 operations of the C loop's body (``benchmarks/c_loop.py``). An
+instruction that several kernels recompute is counted once per kernel: that duplication
+is what the count is for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+from ._common import emit
+
+
+def scan_body_stats(hlo: str) -> dict:
+    comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
+    bodies = [m.group(1) for m in re.finditer(r"while\(.*?body=%?([\w.\-]+)", hlo)]
+    body = max(bodies, key=lambda b: len(comps.get(b, "")))
+    skip = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
+    fusions, copies, ops, per_kernel = 0, 0, Counter(), []
+    for line in comps[body].splitlines():
+        m = re.search(r"= (\S+) fusion\(.*?calls=%?([\w.\-]+)", line)
+        if m and re.match(r"\w+\[\d+\]", m.group(1)):
+            ins = [x for x in comps.get(m.group(2), "").splitlines() if "=" in x and not skip.search(x)]
+            fusions += 1
+            per_kernel.append(len(ins))
+            ops.update(o.group(1) for x in ins if (o := re.search(r"= \S+ ([a-z][\w\-]*)\(", x)))
+        elif re.search(r"= \w+\[\d+\]\S* copy\(", line):
+            copies += 1
+    return {"kernels_per_sample": fusions, "copies_per_sample": copies, "ops_per_scenario_step": sum(per_kernel),
+            "ops_per_kernel": per_kernel, "op_counts": dict(ops.most_common())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.loop_profile", description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--n-constrained", type=int, default=1)
+    ap.add_argument("--config", default="configs/paper.toml")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["XLA_FLAGS"] = f"--xla_dump_to={tmp} --xla_force_host_platform_device_count=1"
+        import jax
+        import jax.numpy as jnp
+
+        import ngmpc_jax as ng
+
+        cfg = ng.load_config(args.config, [f"mpc.n_constrained={args.n_constrained}"])
+        spec = ng.LoopSpec("ng-cmpc", ng.static_from_config(cfg), args.steps, cfg.plant.Ts, dtype=args.dtype, smooth=False)
+        res = ng.rollout(spec, ng.params_from_config(cfg), jnp.linspace(5.0, cfg.plant.stroke_mm, args.batch),
+                         ng.plant_from_config(cfg.plant))
+        jax.block_until_ready(res.metrics)
+        files = sorted(Path(tmp).glob("*rollout_jit*after_optimizations.txt"), key=lambda p: p.stat().st_size)
+        if not files:
+            raise SystemExit("loop_profile: XLA wrote no optimised HLO of rollout_jit")
+        stats = scan_body_stats(files[-1].read_text())
+    out = {"benchmark": "loop_profile", "batch": args.batch, "steps": args.steps, "dtype": args.dtype,
+           "n_constrained": args.n_constrained, "backend": jax.default_backend(), **stats}
+    return emit(out, args.json, f"scan body: {out['kernels_per_sample']} kernels and {out['copies_per_sample']} copies "
+                f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
