@@ -293,11 +293,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out = {**run_c_loop(args.config, args.batch, args.steps, args.repeats, args.dtype, args.dense), **machine()}
+    vec = f"vectorised, {out['vector_bytes']}-byte vectors" if out["vectorised"] else "NOT vectorised"
     return emit(out, args.json, f"C loop: {out['scenario_steps_per_s']:.3g} scenario-steps/s "
                 f"(B={args.batch}, T={args.steps}, {out['threads']} threads, {args.dtype}"
                 f"{', dense' if args.dense else ''}; median {out['median_s']:.3f} s; "
-                f"per-scenario loop {'vectorised, ' + str(out['vector_bytes']) + '-byte vectors' if out['vectorised'] else 'NOT vectorised'}"
-                f", cosh {'/'.join(out['simd_cosh']) or 'scalar'})")
+                f"per-scenario loop {vec}, cosh {'/'.join(out['simd_cosh']) or 'scalar'})")
 
 
 if __name__ == "__main__":
