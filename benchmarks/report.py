@@ -102,7 +102,7 @@ _MISS_NOTES = {
         "The C loop is what this CPU does on this loop: structure of arrays, L1-sized blocks, every operation of "
         "the per-scenario loop in 512-bit vectors (gcc's vectorisation report is in the c_loop JSON), cosh from "
         "libmvec, the design folded into constants (`--dense` reads it at run time, as the rollout does, and "
-        "measured 15-20 % slower).",
+        "measured 10-20 % slower here).",
     "rollout n_c 3 / rollout n_c 1":
         "Profile (B 16384, float32): with steps of 1-2 mm, where no limit is ever reached and the search runs no "
         "iteration, n_c = 3 still ran at 5.7e7 against 1.8e8 for n_c = 1; replacing the search by its unconstrained "
