@@ -90,22 +90,64 @@ def test_export_benchmark_smoke():
         assert case["c_ns_per_step"] > 0 and case["verify_s"] > 0 and case["samples"] >= 1000
 
 
-def test_c_loop_benchmark_matches_the_jax_rollout():
-    """The hand-written C yardstick computes the same loop: its batch means of overshoot and
-    settling time equal the JAX rollout's (float64 both)."""
+# (rel, abs) per metric: float64 to rounding; float32 to its resolution at r <= 200 mm
+# (e_ss and peak-to-peak are differences of ~1e-3 mm between numbers of ~100 mm).
+_C_TOL = {"float64": {"rise_time_s": (1e-9, 1e-12), "settling_time_s": (1e-12, 1e-12), "overshoot_pct": (1e-9, 1e-10),
+                      "steady_state_error_mm": (0, 1e-8), "max_abs_u_pwm": (1e-9, 0), "peak_to_peak_mm": (0, 1e-8)},
+          "float32": {"rise_time_s": (1e-5, 1e-6), "settling_time_s": (1e-6, 1e-7), "overshoot_pct": (0, 1e-3),
+                      "steady_state_error_mm": (0, 1e-4), "max_abs_u_pwm": (1e-6, 0), "peak_to_peak_mm": (0, 2e-4)}}
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dense", [False, True])
+def test_c_loop_matches_the_jax_rollout_per_scenario(dtype, dense):
+    """The C yardstick computes the same loop: every exact metric of every scenario equals the
+    JAX rollout's (same controller dtype, float64 plant in both), and gcc vectorised its
+    per-scenario loop, cosh included (a loop that calls a scalar cosh is not vectorised)."""
+    import numpy as np
+
+    import ngmpc_jax as ng
+    from benchmarks.c_loop import METRICS, run_c_loop
+
+    B, T = 40, 300
+    out = run_c_loop(str(ROOT / "configs" / "paper.toml"), B, T, 1, dtype, dense, per_scenario=True)
+    assert out["vectorised"] and out["vector_bytes"] >= 16, out["gcc_vec_report"]
+    assert out["simd_cosh"], "the binary calls no libmvec cosh"
+    cfg = ng.load_config(ROOT / "configs" / "paper.toml")
+    dist = np.linspace(5.0, cfg.plant.stroke_mm, B)
+    r = ng.rollout(ng.LoopSpec.from_config(cfg, steps=T, smooth=False, dtype=dtype), ng.params_from_config(cfg),
+                   dist, ng.plant_from_config(cfg.plant))
+    for name in METRICS:
+        want = np.asarray(getattr(r.metrics, name), np.float64)
+        rel, abs_ = _C_TOL[dtype][name]
+        np.testing.assert_allclose(out["metrics"][name], want, rtol=rel, atol=abs_, equal_nan=True, err_msg=name)
+    assert np.isnan(r.metrics.settling_time_s).sum() < B  # the comparison is not all-nan
+    assert np.ptp(out["metrics"]["overshoot_pct"]) > 0
+
+
+def test_c_loop_benchmark_cli():
+    """The CLI prints one JSON line whose batch means equal the JAX rollout's and which says
+    the loop was vectorised."""
     import numpy as np
 
     import ngmpc_jax as ng
 
     out = bench("c_loop", "--batch", 40, "--steps", 300, "--repeats", 1, "--dtype", "float64")
+    assert out["vectorised"] and out["simd_cosh"] and out["dtype"] == "float64" and not out["dense"]
     cfg = ng.load_config(ROOT / "configs" / "paper.toml")
     dist = np.linspace(5.0, cfg.plant.stroke_mm, 40)
     r = ng.rollout(ng.LoopSpec.from_config(cfg, steps=300, smooth=False, dtype="float64"), ng.params_from_config(cfg),
                    dist, ng.plant_from_config(cfg.plant))
     ts = np.asarray(r.metrics.settling_time_s)
-    assert out["mean_overshoot_pct"] == pytest.approx(float(np.mean(r.metrics.overshoot_pct)), rel=1e-6)
-    assert out["mean_settling_s"] == pytest.approx(float(np.mean(np.where(np.isnan(ts), -1.0, ts))), rel=1e-6)
-    assert out["scenario_steps_per_s"] > 0 and out["threads"] >= 1
+    assert out["mean_overshoot_pct"] == pytest.approx(float(np.mean(r.metrics.overshoot_pct)), rel=1e-9)
+    assert out["mean_settling_s"] == pytest.approx(float(np.mean(np.where(np.isnan(ts), -1.0, ts))), rel=1e-12)
+    assert out["scenario_steps_per_s"] > 0 and out["threads"] >= 1 and len(out["times_s"]) == 1
+
+
+def test_loop_profile_smoke():
+    out = bench("loop_profile", "--batch", 16, "--steps", 10)
+    assert out["kernels_per_sample"] >= 1 and out["ops_per_scenario_step"] >= out["kernels_per_sample"]
+    assert len(out["ops_per_kernel"]) == out["kernels_per_sample"]
 
 
 def test_numpy_loop_benchmark_smoke():
@@ -131,7 +173,9 @@ def test_report_page_from_results(tmp_path):
     m = {"processor": "x", "machine": "x86_64", "cpu_count": 2, "backend": "cpu", "devices": 2, "python": "3", "jax": "0"}
     roll = lambda v, nc=1: {**m, "scenario_steps_per_s": v, "batch": 16384, "steps": 2000, "command": "c"}  # noqa: E731
     r = {"rollout_f32": roll(2e8), "rollout_f64": roll(1e8), "rollout_f32_smooth": roll(1.5e8), "rollout_nc3": roll(4e7),
-         "c_loop": {**roll(1e8), "threads": 2}, "numpy_loop": {"steps_per_s": 2e4, "command": "c"},
+         "c_loop": {**roll(4e8), "threads": 2, "vectorised": True, "vector_bytes": 64, "simd_cosh": ["_ZGVeN16v_coshf"]},
+         "c_loop_f64": {**roll(2e8), "threads": 2, "vectorised": True, "vector_bytes": 64, "simd_cosh": ["_ZGVeN8v_cosh"]},
+         "numpy_loop": {"steps_per_s": 2e4, "command": "c"},
          "gradient": {"batch": 4096, "steps": 2000, "n_params": 8, "checkpoint_every": 10, "loss_s": 0.2, "reverse_s": 0.7,
                       "forward_s": 1.5, "loss_peak_rss_mb": 400, "reverse_peak_rss_mb": 900, "forward_peak_rss_mb": 600,
                       "reverse_over_loss": 3.5, "forward_over_loss": 7.5, "central_differences_over_loss": 16, "command": "c"},
@@ -152,3 +196,7 @@ def test_report_page_from_results(tmp_path):
     report.write_page(r, page, tmp_path / "p.png")
     text = page.read_text()
     assert "| rollout n_c 3 / rollout n_c 1 | 0.2 | >= 0.25 | **no** |" in text and "Generated by" in text
+    assert "| rollout / vectorised C loop (B 16384, T 2000, n_c 1, float32 both) | 0.5 | >= 0.5 | yes |" in text
+    # each ratio says its yardstick: float64 rollout against the float64 C loop
+    assert "| JAX rollout, float64, n_c 1 | 1e+08 | 5,000x | 0.50x |" in text
+    assert "| vectorised C, float64, 2 OpenMP threads | 2e+08 | 10,000x | 1.00x |" in text
