@@ -35,9 +35,12 @@ def main(argv=None) -> int:
     import ngmpc_jax as ng
     from tuning.montecarlo import run_montecarlo, summarise
 
-    cfg = ng.load_config(args.config, ["experiment.distances_mm=[100.0]",
-                                       f"experiment.duration_s={args.steps * 0.01}",
-                                       f"montecarlo.chunk_size={args.chunk}", "montecarlo.envelope_scenarios=0"])
+    from ngmpc_jax.config import replace
+
+    # the tuning horizon is irrelevant here, but a rule ties it to the experiment's: cleared
+    cfg = replace(ng.load_config(args.config), {"tuning.duration_s": None, "experiment.distances_mm": [100.0],
+                                               "experiment.duration_s": args.steps * 0.01,
+                                               "montecarlo.chunk_size": args.chunk, "montecarlo.envelope_scenarios": 0})
     params = ng.params_from_config(cfg)
     t0 = time.perf_counter()
     res = run_montecarlo(cfg, params, args.n, 0, progress=False)
