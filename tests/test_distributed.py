@@ -116,6 +116,7 @@ MC = ["montecarlo", PAPER, "--n", "40", "--seed", "5", "--no-progress", *_sets(M
 GRID = ["grid", PAPER, "--no-progress", *_sets(GRID_SETS)]
 
 
+@pytest.mark.slow   # about 90 s: in .ci/run's slow pass
 def test_two_processes_give_the_files_of_one(tmp_path):
     """2 processes (process 1 set up by the JAX_* variables), 2 Monte Carlo chunks (each padded: 60 rollouts
     over 2 devices, 32 a device) and

@@ -105,6 +105,7 @@ def test_uniform_explorer_spreads_over_the_bounds():
     assert np.all(np.diff(poles, axis=1) > 0) and poles.min() >= space.poles[0] and poles.max() <= space.poles[1]
 
 
+@pytest.mark.slow
 def test_hybrid_and_population_return_certified_gains_no_worse_than_the_start():
     from tuning.tune import run_tuner
 
