@@ -90,7 +90,12 @@ def _batched(prob, popsize: int):
         return _CACHE["batch", id(prob), popsize]
     from tuning.population import batched_loss, flatten, unflatten
 
-    run = batched_loss(prob.loss, prob.certified)
+    import jax
+
+    # A schedule's evaluation (a vmap over the distance groups inside the vmap over candidates)
+    # hung in XLA's CPU runtime when sharded over two host devices (jax 0.10.2, every thread in
+    # a futex wait); it runs on one device, as the peers' single-candidate calls do.
+    run = batched_loss(prob.loss, prob.certified, jax.devices()[:1] if hasattr(prob, "parts") else None)
     th = prob.theta0()
     t = time.perf_counter()
     np.asarray(run(unflatten(np.tile(flatten(th), (popsize, 1)), th), prob.data())[0])
