@@ -141,6 +141,8 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
          f"JAX {m['jax']}. Medians of repeated calls after a warm-up; every number below comes from this one run"
          + (f" (1-minute load average {min(loads):.1f} to {max(loads):.1f} on {m['cpu_count']} cores)" if loads else "")
          + ".", "",
+         "The tuners (the project's against random search, CMA-ES and TPE) are measured apart, by "
+         "`python -m benchmarks.tuners`: [tuners.md](tuners.md).", "",
          "## Targets", "", "| target | measured | wanted | met |", "|---|---|---|---|"]
     for name, v, want, ok in targets(r):
         L.append(f"| {name} | {_fmt(float(v))} | {want} | {'yes' if ok else '**no**'} |")
