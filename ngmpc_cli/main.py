@@ -20,6 +20,8 @@ from .parser import (EXIT_USAGE, MAX_ENVELOPE_VALUES, MAX_IDENTIFY_SAMPLES, MAX_
 
 __all__ = ["main"]
 
+LOW_FIT_PCT = 80.0   # identify warns below this fit (the paper's identification: 85.6 % on the physics plant)
+
 
 def _cmd_design(args, cfg) -> None:
     from ngmpc_jax.experiment import design_summary, design_text
@@ -175,7 +177,11 @@ def _cmd_identify(args, cfg) -> None:
     if cfg.plant.kind != "physics":
         print(f"note: {cfg.source} has plant.kind = 'arx'; identifying the physics plant of its [physics_plant] section")
     physics = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, kind="physics"))
-    idf = identify(simulated_plant(physics), Excitation(samples=args.samples, seed=args.seed), args.nb, args.nk)
+    ex = Excitation.for_stroke(cfg.plant.stroke_mm, samples=args.samples, seed=args.seed)
+    idf = identify(simulated_plant(physics), ex, args.nb, args.nk)
+    if idf.fit_pct < LOW_FIT_PCT:
+        print(f"ngmpc identify: warning: the fit is {idf.fit_pct:.1f} %, below {LOW_FIT_PCT:g} %: the ARX(3) model "
+              "explains the excitation poorly (check identification.png)", file=sys.stderr)
     identified_config(cfg, idf)  # the identified model must make a valid design: ConfigError before writing
     with atomic_dir(args.out) as tmp:
         write_outputs(tmp, cfg, idf, seed=args.seed, samples=args.samples)

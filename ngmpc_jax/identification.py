@@ -47,6 +47,12 @@ class Excitation:
     low_mm: float = 50.0
     high_mm: float = 150.0
 
+    @classmethod
+    def for_stroke(cls, stroke_mm: float, **kw) -> "Excitation":
+        """The excitation reversing at a quarter and three quarters of the stroke (50 and 150 mm
+        for the paper's 200 mm)."""
+        return cls(low_mm=0.25 * stroke_mm, high_mm=0.75 * stroke_mm, **kw)
+
 
 def excite(pp: PhysicsPlant, ex: Excitation = Excitation()):
     """``(u, y)``, each ``(samples,)``: the step signal and the rod position (mm) it produced.

@@ -138,3 +138,24 @@ def test_bad_logs_get_one_line_and_exit_2(tmp_path, case, needle):
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert needle in lines[0], lines[0]
     assert not out.exists()
+
+
+def test_the_builtin_excitation_takes_its_limits_from_the_stroke():
+    """A 100 mm stroke: the step sequence reverses at 25 and 75 mm (not the 200 mm rig's 50 and
+    150), so the rod stays off the end stops and the fit stays near the 200 mm rig's, where
+    fixed limits gave 53.9 %."""
+    import dataclasses
+
+    import ngmpc_jax as ng
+    from ngmpc_jax.identification import Excitation, identify
+    from ngmpc_jax.scenarios import simulated_plant
+
+    cfg = ng.load_config(PHYSICS, ["plant.stroke_mm=100.0", "experiment.distances_mm=[25.0, 50.0, 75.0]"])
+    ex = Excitation.for_stroke(cfg.plant.stroke_mm)
+    assert (ex.low_mm, ex.high_mm) == (25.0, 75.0)
+    assert Excitation.for_stroke(200.0) == Excitation()
+    pp = simulated_plant(dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, kind="physics")))
+    idf = identify(pp, ex)
+    at_stop = (idf.y <= 0.5) | (idf.y >= 99.5)
+    assert at_stop[50:].mean() < 0.02, at_stop.mean()
+    assert idf.fit_pct > 70.0
