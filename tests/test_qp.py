@@ -263,6 +263,8 @@ def _reference_row(args):
         return reference.enumerate_qp(Om, q, G, l, h)[1], "full"
     fh, fl = np.isfinite(h), np.isfinite(l)
     sol = qpsolvers.solve_qp(Om, q, np.vstack([G[fh], -G[fl]]), np.r_[h[fh], -l[fl]], solver="piqp", **PIQP_SETTINGS)
+    if sol is None:   # piqp gave no answer: the exact enumeration over every row decides
+        return reference.enumerate_qp(Om, q, G, l, h)[1], "full"
     g = G @ sol
     near = (g >= h - 1e-5 * (1 + np.abs(h))) | (g <= l + 1e-5 * (1 + np.abs(l)))
     x, f = reference.enumerate_qp(Om, q, G[near], l[near], h[near])
