@@ -33,7 +33,7 @@ from .limits import PWM_LIMIT
 from .physics import PhysicsPlant, physics_init, physics_output, physics_step
 
 __all__ = ["Excitation", "excite", "fit_arx", "arx_companion", "simulate_arx", "estimated_initial_response",
-           "nrmse_fit", "Identified", "identify", "identified_config", "dropped_families", "write_outputs",
+           "nrmse_fit", "pole_list", "Identified", "identify", "identified_config", "dropped_families", "write_outputs",
            "summary_line"]
 
 
@@ -153,6 +153,13 @@ def nrmse_fit(y, y_sim) -> float:
     return float(100.0 * (1.0 - np.linalg.norm(y - y_sim) / np.linalg.norm(y - y.mean())))
 
 
+def pole_list(Ap) -> list:
+    """The eigenvalues of ``Ap`` by modulus, JSON-ready: a real pole as a float, a complex one as
+    ``[re, im]``."""
+    poles = sorted(np.linalg.eigvals(np.asarray(Ap, np.float64)), key=lambda p: (abs(p), p.imag))
+    return [float(p.real) if abs(p.imag) < 1e-12 else [float(p.real), float(p.imag)] for p in poles]
+
+
 @dataclasses.dataclass
 class Identified:
     Ap: np.ndarray
@@ -169,11 +176,11 @@ class Identified:
     y_sim: np.ndarray
 
     def summary(self) -> dict:
-        poles = sorted(np.linalg.eigvals(self.Ap), key=lambda p: (abs(p), p.imag))
+        poles = pole_list(self.Ap)
         return {"fit_pct": self.fit_pct, "fit_pct_zero_initial_state": self.fit_pct_zero_ic, "a": self.a.tolist(), "b": self.b.tolist(), "na": int(self.a.size),
                 "nb": int(self.b.size), "nk": int(self.nk),
-                "poles": [float(p.real) if abs(p.imag) < 1e-12 else [float(p.real), float(p.imag)] for p in poles],
-                "dominant_pole": float(max(abs(p) for p in poles)), "Ap": self.Ap.tolist(), "Bp": self.Bp.tolist(),
+                "poles": poles,
+                "dominant_pole": float(np.max(np.abs(np.linalg.eigvals(self.Ap)))), "Ap": self.Ap.tolist(), "Bp": self.Bp.tolist(),
                 "Cp": self.Cp.tolist(), "samples": int(self.u.size)}
 
 

@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError
-from .identification import (arx_companion, estimated_initial_response, fit_arx, nrmse_fit, simulate_arx)
+from .identification import (arx_companion, estimated_initial_response, fit_arx, nrmse_fit, pole_list,
+                             simulate_arx)
 from .limits import PWM_LIMIT
 
 __all__ = ["LogError", "read_log", "identify_log", "LogIdentified", "DEFAULT_COLUMNS", "MIN_SAMPLES",
@@ -145,12 +146,11 @@ class LogIdentified:
         return float(np.max(np.abs(np.linalg.eigvals(self.Ap))))
 
     def summary(self) -> dict:
-        poles = sorted(np.linalg.eigvals(self.Ap), key=lambda p: (abs(p), p.imag))
         return {"source": "log", "Ts": self.Ts, "samples": int(self.t.size), "train_samples": self.n_train,
                 "validation_samples": int(self.t.size - self.n_train), "fit_train_pct": self.fit_train_pct,
                 "fit_validation_pct": self.fit_validation_pct, "a": self.a.tolist(), "b": self.b.tolist(),
                 "na": int(self.a.size), "nb": int(self.b.size), "nk": int(self.nk),
-                "poles": [float(p.real) if abs(p.imag) < 1e-12 else [float(p.real), float(p.imag)] for p in poles],
+                "poles": pole_list(self.Ap),
                 "dominant_pole": self.dominant_pole, "Ap": self.Ap.tolist(), "Bp": self.Bp.tolist(),
                 "Cp": self.Cp.tolist(), "noise_std_mm": self.noise_std_mm, "noise_from": self.noise_from, "encoder_mm": self.encoder_mm,
                 "warnings": list(self.warnings)}
