@@ -41,6 +41,7 @@ from .config import ConfigError
 from .identification import (arx_companion, estimated_initial_response, fit_arx, nrmse_fit, pole_list,
                              simulate_arx)
 from .limits import PWM_LIMIT
+from .logs import LogError   # one error for every log the rig gives (a ConfigError: exit 2)
 
 __all__ = ["LogError", "read_log", "identify_log", "LogIdentified", "DEFAULT_COLUMNS", "MIN_SAMPLES",
            "UNIFORM_TOL"]
@@ -49,10 +50,6 @@ DEFAULT_COLUMNS = ("time_s", "u_pwm", "y_mm")
 MIN_SAMPLES = 100        # fit and validation both need a few dozen samples per coefficient
 UNIFORM_TOL = 0.01       # every time step within 1 % of the median
 MAX_LOG_BYTES = 512 * 1024 * 1024
-
-
-class LogError(ConfigError):
-    """A log the identification cannot use (one line naming the file, row or column)."""
 
 
 def read_log(path, columns=DEFAULT_COLUMNS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
