@@ -46,7 +46,7 @@ from jax.scipy.linalg import solve_triangular
 from . import dual_qp
 from ._soa import dot, matvec
 
-__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "SearchState", "row_bounds",
+__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "SearchState", "row_bounds",
            "default_iterations", "n_rows"]
 
 
@@ -355,6 +355,32 @@ def solve(qd: QPData, z_u, l, h, max_iter: int):
     z, _ = _z(qd, z_u, l, h, max_iter)
     s = _search(*map(jax.lax.stop_gradient, (qd, z_u, l, h)), max_iter)
     return z, s
+
+
+LANES = 8  # one AVX-512 vector of float64 (the rollout pads its scenario axis the same way)
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _solve_lanes(qd, z_u, l, h, max_iter):
+    return jax.vmap(lambda *a: solve(*a, max_iter))(qd, z_u, l, h)
+
+
+def solve_batch(qd: QPData, z_u, l, h, max_iter: int):
+    """:func:`solve` over a leading batch axis of every argument, padded to whole :data:`LANES`.
+
+    The answer for an instance does not depend on the batch it comes in, bit for bit: the
+    solver's products are written out so that XLA cannot reorder them by batch size, and the
+    batch is padded with copies of its last instance to a multiple of 8. Unpadded, a batch of
+    one is compiled as scalar code, in which LLVM contracts a different set of multiply-adds
+    into FMA instructions (round-off of 1e-12 relative; see docs/qp.md).
+    """
+    B = z_u.shape[0]
+    pad = (-B) % LANES
+    if pad:
+        grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)  # noqa: E731
+        qd, z_u, l, h = jax.tree.map(grow, (qd, z_u, l, h))
+    z, s = _solve_lanes(qd, z_u, l, h, max_iter)
+    return jax.tree.map(lambda a: a[:B], (z, s))
 
 
 def constrained_du(design, static, xs, u_prev):

@@ -297,24 +297,44 @@ def test_jax_numpy_realtime_and_c_agree_on_the_hard_cases(tmp_path):
             assert abs(du_rt - du_jax) <= 1e-9 * (1 + abs(du_jax)), (case["name"], solver, du_rt, du_jax)
 
 
+def _np_mv(M, x):
+    """Batched ``M @ x`` as NumPy multiply-adds, one column at a time: elementwise, so each
+    instance's rounding does not depend on the batch around it."""
+    acc = M[..., 0] * x[:, None, 0]
+    for k in range(1, x.shape[1]):
+        acc = acc + M[..., k] * x[:, None, k]
+    return acc
+
+
+def _solve_batch(static, d, xs, u_prev, idx):
+    """``qp.solve_batch`` on the instances ``idx``: the library's batched entry, with the loop's
+    products before and after it done in NumPy."""
+    pick = lambda a: np.asarray(a)[idx]  # noqa: E731
+    qd = jax.tree.map(pick, d.qp)
+    l, h = _bounds(static, np.asarray(u_prev)[idx])
+    z, s = qp.solve_batch(qd, -_np_mv(qd.Kz, np.asarray(xs)[idx]), l, h, qp.default_iterations(_shape(static)))
+    z = np.asarray(z)
+    return _np_mv(qd.T, z), np.asarray(s.status), np.asarray(s.it)
+
+
 def test_the_same_answer_at_every_batch_size():
-    """Bit for bit at batch sizes 8, 64 and 2005: the solver's arithmetic is written out so XLA
-    cannot reorder it by batch size. At batch size 1 LLVM contracts a different set of
-    multiply-adds into FMA instructions (bit for bit again under --xla_cpu_max_isa=AVX, which has
-    no FMA; see docs/qp.md), so there the same active set is reached and the answer agrees to
-    round-off, checked on every instance."""
+    """Bit for bit at batch sizes 1, 8, 64 and 2005 through ``qp.solve_batch``: the solver's
+    arithmetic is written out so that XLA cannot reorder it by batch size, and the batch is
+    padded to whole vector lanes, so a batch of one runs the same vector code as any other
+    (unpadded, LLVM contracts other multiply-adds into FMAs there; see docs/qp.md)."""
     static = _static(3, 9, -50.0, 70.0)
     d, xs, u_prev = _hostile(np.random.default_rng(5), 2005, static)
-    full, _, status, it = _solve(static, d, xs, u_prev)[:4]
-    sub = lambda n: _solve(static, jax.tree.map(lambda a: a[:n], d), xs[:n], u_prev[:n])[0]  # noqa: E731
+    full, status, it = _solve_batch(static, d, xs, u_prev, np.arange(2005))
+    assert (status == 1).all()
     for n in (8, 64):
-        assert np.array_equal(sub(n), full[:n]), n
-    worst = 0.0
+        assert np.array_equal(_solve_batch(static, d, xs, u_prev, np.arange(n))[0], full[:n]), n
     for i in range(0, 2005, 5):
-        one, _, s1, it1 = _solve(static, jax.tree.map(lambda a: a[i:i + 1], d), xs[i:i + 1], u_prev[i:i + 1])[:4]
-        assert s1[0] == status[i] == 1 and it1[0] == it[i], i
-        worst = max(worst, float(np.abs(one[0] - full[i]).max() / (1.0 + np.abs(full[i]).max())))
-    assert worst <= 1e-12, worst
+        one, s1, it1 = _solve_batch(static, d, xs, u_prev, np.array([i]))
+        assert s1[0] == status[i] and it1[0] == it[i], i
+        assert np.array_equal(one[0], full[i]), (i, one[0], full[i])
+    # the same instances in another order and in another batch: the same bits
+    perm = np.random.default_rng(6).permutation(2005)[:123]
+    assert np.array_equal(_solve_batch(static, d, xs, u_prev, perm)[0], full[perm])
 
 
 # ------------------------------------------------------------------------------------------

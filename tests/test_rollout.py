@@ -281,3 +281,26 @@ def test_a_reference_profile_matches_the_numpy_loop_and_scores_each_step(paper_c
             np.testing.assert_allclose(float(getattr(res.metrics, name)[j]), want[name], rtol=1e-9, atol=1e-9,
                                        err_msg=f"{name} of step {j}")
         prev = r
+
+
+def test_a_scenario_gives_the_same_bits_alone_and_in_any_batch(paper_cfg, paper_design):
+    """With the exact QP in the loop (n_constrained = 3) and saturating moves, a scenario rolled
+    out alone gives bit for bit what it gives inside batches of 9 and 2005: the rollout pads the
+    scenario axis to whole vector lanes, so no batch runs as scalar code (docs/qp.md)."""
+    import dataclasses
+
+    plant, params, static, _ = paper_design
+    spec = _loop(dataclasses.replace(static, n_constrained=3), 300)
+    dist = np.linspace(-150.0, 190.0, 2005)
+    dist[np.abs(dist) < 5.0] = 5.0
+    metrics = lambda idx: {n: np.asarray(getattr(ng.rollout(spec, params, jnp.asarray(dist[idx]), plant).metrics, n))
+                           for n in M.METRIC_NAMES}  # noqa: E731
+    full = metrics(np.arange(2005))
+    assert full["max_abs_u_pwm"].max() == 255.0   # the long moves saturate the valves
+    nine = metrics(np.arange(9))
+    for i in (0, 4, 8, 1000, 2004):
+        alone = metrics(np.array([i]))
+        for n in M.METRIC_NAMES:
+            assert np.array_equal(alone[n][0], full[n][i], equal_nan=True), (i, n, alone[n][0], full[n][i])
+            if i < 9:
+                assert np.array_equal(nine[n][i], full[n][i], equal_nan=True), (i, n)
