@@ -168,19 +168,41 @@ def _cmd_reproduce(args, cfg) -> None:
 
 
 def _cmd_calibrate(args, cfg) -> None:
+    from ngmpc_jax.config import ConfigError
     from ngmpc_jax.io import atomic_dir
-    from tuning.calibration_io import default_measured, load_measured, summary_line, write_outputs
-    from tuning.physics_calibrate import calibrate
+    from tuning.calibration_io import default_measured, load_measured
+    from tuning.trajectory_calibrate import is_step_log
 
     path = args.measured or default_measured()
-    measured = load_measured(path)  # ConfigError naming the file and field, before any work
     say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"calibrate: {msg}", file=sys.stderr,
                                                                           flush=True))
+    if is_step_log(path):   # a rig's closed-loop log: the trajectories themselves are fitted
+        from ngmpc_jax.experiment import controller_params
+        from ngmpc_jax.logs import read_steps_csv
+        from tuning import trajectory_calibrate as tc
+
+        controller = args.controller or "ng-cmpc"
+        logged = read_steps_csv(path)   # LogError naming the row or column, before any work
+        params = controller_params(cfg, controller, args.gains)
+        cal = tc.calibrate_trajectories(cfg, logged, controller=controller, params=params, source=path,
+                                        n_random=args.n, rounds=args.rounds, seed=args.seed, log=say)
+        with atomic_dir(args.out) as tmp:
+            tc.write_outputs(tmp, cal)
+        print(tc.summary_line(cal, args.out))
+        return
+    from tuning import calibration_io as cio
+    from tuning.physics_calibrate import calibrate
+
+    if args.controller or args.gains:
+        raise ConfigError(f"--{'controller' if args.controller else 'gains'}: only for a step log (columns "
+                          f"experiment,time_s,r_mm,y_mm,u_pwm); {path} is a table of step metrics, one row per "
+                          "controller and distance")
+    measured = load_measured(path)  # ConfigError naming the file and field, before any work
     cal = calibrate(cfg, measured, source=args.measured or "the paper's Table 2", n_random=args.n,
                     rounds=args.rounds, seed=args.seed, log=say)
     with atomic_dir(args.out) as tmp:
-        write_outputs(tmp, cal)
-    print(summary_line(cal, args.out))
+        cio.write_outputs(tmp, cal)
+    print(cio.summary_line(cal, args.out))
 
 
 def _cmd_identify(args, cfg) -> None:

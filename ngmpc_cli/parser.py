@@ -119,11 +119,20 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars or stage lines on stderr")
 
     p = sub.add_parser("calibrate", help="fit the physics plant's parameters ([physics_plant]) to measured step "
-                                         "responses in the format of the paper's Table 2")
+                                         "responses (a table in the format of the paper's Table 2, or a step log), or "
+                                         "the [perturbations] ranges of the linear plant to a step log")
     _add_common(p)
-    p.add_argument("--measured", metavar="TABLE.csv", help="the measured responses: columns distance_mm, controller "
-                   "(CMPC, NG-CMPC, PFC-O, PI), t_r_s, t_s_s, overshoot_pct, e_ss_mm (default: the paper's Table 2)")
-    _add_out(p, "write calibrated.toml and calibration.md")
+    p.add_argument("--measured", metavar="FILE.csv", help="the measured responses: a table with columns distance_mm, "
+                   "controller (CMPC, NG-CMPC, PFC-O, PI), t_r_s, t_s_s, overshoot_pct, e_ss_mm (default: the "
+                   "paper's Table 2), or a step log with columns experiment,time_s,r_mm,y_mm,u_pwm (what ngmpc "
+                   "run-loop writes): its trajectories are fitted, the physics plant's parameters (plant.kind = "
+                   "'physics') or the linear plant's perturbation ranges (plant.kind = 'arx')")
+    p.add_argument("--controller", choices=[n for n in controllers.names() if n != "mpc"],
+                   help="with a step log: the controller that ran on the rig (default ng-cmpc)")
+    p.add_argument("--gains", metavar="FILE", help="with a step log: the controller's parameters from this tuned "
+                   "config or gains.json (default: the config's)")
+    _add_out(p, "write calibrated.toml and calibration.md (and calibration.json, calibration_<experiment>.png for a "
+             "step log)")
     p.add_argument("--n", type=int, default=256, help="random candidates before the refinement, in [1, 100000] "
                    "(default 256)")
     p.add_argument("--rounds", type=int, default=8, help="refinement rounds of 64 candidates, in [0, 1000] (default 8)")

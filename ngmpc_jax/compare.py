@@ -24,12 +24,13 @@ from .experiment import simulate
 from .logs import LogError
 from .metrics import METRIC_NAMES, step_metrics_np
 
-__all__ = ["compare", "write_outputs", "summary_line", "MIN_MOVE_MM"]
+__all__ = ["compare", "check_step", "move_metrics", "write_outputs", "summary_line", "MIN_MOVE_MM"]
 
 MIN_MOVE_MM = 0.5     # a step must move the reference at least this far from the start
 
 
-def _check(name: str, cols: dict, cfg: Config, source: str) -> float:
+def check_step(name: str, cols: dict, cfg: Config, source: str) -> tuple[float, float]:
+    """``(r, y0)`` of a logged step (LogError, one line, for anything compare cannot take)."""
     t, r, y = cols["time_s"], cols["r_mm"], cols["y_mm"]
     if t.size * cfg.plant.Ts < 1.0:
         raise LogError(f"{source}: experiment {name}: {t.size} samples ({t.size * cfg.plant.Ts:g} s); compare needs "
@@ -66,7 +67,7 @@ def compare(cfg: Config, experiments: dict, *, controller: str = "ng-cmpc", para
     band = cfg.experiment.settling_band
     out = []
     for name, cols in experiments.items():
-        r, y0 = _check(name, cols, cfg, source)
+        r, y0 = check_step(name, cols, cfg, source)
         n = int(cols["time_s"].size)
         dur = n * cfg.plant.Ts
         # the simulation starts at rest where the rod was measured first (bumpless, as the rig's controller)
@@ -78,8 +79,7 @@ def compare(cfg: Config, experiments: dict, *, controller: str = "ng-cmpc", para
         sim = simulate(run, controller=controller, trajectories=True, params=params)["results"][0]
         y_sim, u_sim = np.asarray(sim["y_mm"], np.float64), np.asarray(sim["u_pwm"], np.float64)
         y, u = cols["y_mm"], cols["u_pwm"]
-        sgn = 1.0 if r >= y0 else -1.0   # metrics of the move in its own direction, as the rollout's
-        meas = step_metrics_np(sgn * (y - y0), u, sgn * (r - y0), cfg.plant.Ts, band)
+        meas = move_metrics(y, u, r, y0, cfg.plant.Ts, band)
         dy = y - y_sim
         out.append({"experiment": name, "distance_mm": r - y0, "start_mm": y0, "reference_mm": r, "samples": n,
                     "measured": {k: _num(meas[k]) for k in METRIC_NAMES},
@@ -88,6 +88,13 @@ def compare(cfg: Config, experiments: dict, *, controller: str = "ng-cmpc", para
                               "u_rms_pwm": float(np.sqrt(np.mean((u - u_sim) ** 2)))},
                     "t": cols["time_s"], "r": cols["r_mm"], "y": y, "u": u, "y_sim": y_sim, "u_sim": u_sim})
     return {"controller": controller, "experiments": out}
+
+
+def move_metrics(y, u, r: float, y0: float, Ts: float, band: float) -> dict:
+    """The exact step metrics of a logged move from ``y0`` to ``r`` in its own direction (those of
+    the closed-loop rollout: a retract move is scored as the extending move it mirrors)."""
+    sgn = 1.0 if r >= y0 else -1.0
+    return step_metrics_np(sgn * (np.asarray(y) - y0), u, sgn * (r - y0), Ts, band)
 
 
 def _num(v):

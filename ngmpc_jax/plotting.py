@@ -328,3 +328,25 @@ def plot_compare(path, t, r, y_meas, u_meas, y_sim, u_sim, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_calibration_trajectory(path, t, r, y_meas, y_before, y_after, title: str) -> None:
+    """A logged step response over its simulation before and after a calibration, and both errors."""
+    fig, (ax_y, ax_e) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.5]})
+    ax_y.plot(t, r, color="0.5", lw=0.8, ls="--", label="reference")
+    ax_y.plot(t, y_meas, color="tab:blue", lw=1.4, label="measured")
+    ax_y.plot(t, y_before, color="tab:red", lw=0.9, ls=":", label="simulated, config as given")
+    ax_y.plot(t, y_after, color="tab:orange", lw=1.0, label="simulated, calibrated")
+    ax_e.plot(t, np.asarray(y_meas) - np.asarray(y_before), color="tab:red", lw=0.8, ls=":", label="as given")
+    ax_e.plot(t, np.asarray(y_meas) - np.asarray(y_after), color="tab:orange", lw=0.9, label="calibrated")
+    ax_e.set_ylabel("measured - simulated [mm]")
+    ax_e.set_xlabel("time [s]")
+    ax_e.legend(loc="upper right", fontsize=8)
+    ax_e.grid(alpha=0.3)
+    ax_y.set_ylabel("position y [mm]")
+    ax_y.set_title(title)
+    ax_y.legend(loc="best", fontsize=8)
+    ax_y.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -32,8 +32,9 @@ import numpy as np
 
 from ngmpc_jax.config import Config, ConfigError
 
-__all__ = ["SPACE", "TOLERANCE", "evaluate", "physics_score", "calibrate", "PhysicsCalibration", "candidate_config",
-           "final_value_metrics", "identify_candidates", "velocity_gain", "LABELS", "NAMES"]
+__all__ = ["SPACE", "TOLERANCE", "evaluate", "local_search", "candidate_plants", "space_point", "physics_score",
+           "calibrate", "PhysicsCalibration", "candidate_config", "final_value_metrics", "identify_candidates",
+           "velocity_gain", "LABELS", "NAMES"]
 
 # (name, low, high, log scale). "static_ratio" is static_N / coulomb_N, "dead_volume_cm3" both chambers'.
 SPACE = (("conductance_dm3_s_bar", 0.02, 0.4, True), ("coulomb_N", 0.5, 60.0, True), ("static_ratio", 1.0, 1.6, False),
@@ -92,7 +93,7 @@ def space_point(cfg: Config) -> dict:
             "bristle_stiffness_N_mm": pc.bristle_stiffness_N_mm, "bristle_damping_N_s_m": pc.bristle_damping_N_s_m}
 
 
-def _plants(cfg: Config, cands: list, n_dist: int):
+def candidate_plants(cfg: Config, cands: list, n_dist: int):
     import jax
     import jax.numpy as jnp
 
@@ -132,9 +133,9 @@ def evaluate(cfg: Config, cands: list, controllers=("cmpc", "ng-cmpc"), distance
         for s in range(0, n, chunk):
             idx = [min(i, n - 1) for i in range(s, s + chunk)]  # a full chunk: one compiled shape
             if params is None:
-                pp, p = _plants(cfg, [cands[i] for i in idx], D.size), ctrl.params(cfg)
+                pp, p = candidate_plants(cfg, [cands[i] for i in idx], D.size), ctrl.params(cfg)
             else:
-                pp = _plants(cfg, cands[:1], 1)
+                pp = candidate_plants(cfg, cands[:1], 1)
                 pp = jax.tree.map(lambda x: x[0], pp)
                 ps = [params[name][i] for i in idx]
                 p = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack([jnp.asarray(x, jnp.float64) for x in xs]), D.size,
@@ -223,7 +224,7 @@ def identify_candidates(cfg: Config, cands: list, chunk: int = 32) -> dict:
     N = len(cands)
     for s in range(0, N, chunk):
         idx = [min(i, N - 1) for i in range(s, s + chunk)]
-        us, ys = (np.asarray(a, np.float64) for a in run(_plants(cfg, [cands[i] for i in idx], 1)))
+        us, ys = (np.asarray(a, np.float64) for a in run(candidate_plants(cfg, [cands[i] for i in idx], 1)))
         for i in range(min(chunk, N - s)):
             u, y = us[i], ys[i]
             if not np.all(np.isfinite(y)):
@@ -316,7 +317,7 @@ def _around(rng, space, base: dict, spread: float):
     return c
 
 
-def _search(score_fn, space, start: list, rng, *, n_random: int, rounds: int, per_round: int, elite: int,
+def local_search(score_fn, space, start: list, rng, *, n_random: int, rounds: int, per_round: int, elite: int,
             spread: float, log):
     def score_of(cs):  # a candidate whose score is not finite (a plant that never moved: nan fit) loses
         sc = np.asarray(score_fn(cs), np.float64)
@@ -381,7 +382,7 @@ def calibrate(cfg: Config, measured: dict, *, source: str = "", n_random: int = 
 
     say(f"physics parameters: {n_random + 1} random candidates, then {rounds} rounds of {per_round}")
     space = space_of(cfg)
-    values, best, n_eval = _search(score, space, [{k: v for k, v in space_point(cfg).items()
+    values, best, n_eval = local_search(score, space, [{k: v for k, v in space_point(cfg).items()
                                                    if k in dict((n, 0) for n, *_ in space)}], rng, n_random=n_random, rounds=rounds,
                                    per_round=per_round, elite=elite, spread=spread, log=say)
     baselines = {}
@@ -400,7 +401,7 @@ def calibrate(cfg: Config, measured: dict, *, source: str = "", n_random: int = 
             sim = evaluate(cfg, [values], (name,), dists, params={name: ps})
             return physics_score(sim, measured, dists, dur, hunt, weights={name: 1.0})
 
-        b, _, n_b = _search(bscore, space, [start], rng, n_random=min(32, n_random), rounds=min(3, rounds),
+        b, _, n_b = local_search(bscore, space, [start], rng, n_random=min(32, n_random), rounds=min(3, rounds),
                             per_round=32, elite=4, spread=0.3, log=say)
         baselines[name] = b
         n_eval += n_b
