@@ -22,9 +22,9 @@ import numpy as np
 from .config import Config, replace
 from .experiment import simulate
 from .logs import LogError
-from .metrics import METRIC_NAMES, step_metrics_np
+from .metrics import METRIC_NAMES, move_metrics
 
-__all__ = ["compare", "check_step", "move_metrics", "write_outputs", "summary_line", "MIN_MOVE_MM"]
+__all__ = ["compare", "check_step", "write_outputs", "summary_line", "MIN_MOVE_MM"]
 
 MIN_MOVE_MM = 0.5     # a step must move the reference at least this far from the start
 
@@ -88,13 +88,6 @@ def compare(cfg: Config, experiments: dict, *, controller: str = "ng-cmpc", para
                               "u_rms_pwm": float(np.sqrt(np.mean((u - u_sim) ** 2)))},
                     "t": cols["time_s"], "r": cols["r_mm"], "y": y, "u": u, "y_sim": y_sim, "u_sim": u_sim})
     return {"controller": controller, "experiments": out}
-
-
-def move_metrics(y, u, r: float, y0: float, Ts: float, band: float) -> dict:
-    """The exact step metrics of a logged move from ``y0`` to ``r`` in its own direction (those of
-    the closed-loop rollout: a retract move is scored as the extending move it mirrors)."""
-    sgn = 1.0 if r >= y0 else -1.0
-    return step_metrics_np(sgn * (np.asarray(y) - y0), u, sgn * (r - y0), Ts, band)
 
 
 def _num(v):

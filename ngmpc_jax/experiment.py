@@ -170,7 +170,7 @@ def _simulate_profile(cfg: Config, ctrl, loop, params, trajectories: bool) -> di
 
 
 def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool) -> dict:
-    from .metrics import step_metrics_np
+    from .metrics import move_metrics
     from .realtime import RealtimeController, simulate_plant_loop
 
     plant = plant_from_config(cfg.plant)
@@ -182,8 +182,7 @@ def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool) -> dic
     for d in dist:
         r = y0 + float(d)
         ys, us = simulate_plant_loop(rt, cfg.plant.Ap, cfg.plant.Bp, cfg.plant.Cp, r, cfg.steps, y0_mm=y0)
-        sgn = 1.0 if r >= y0 else -1.0   # the move in its own direction, as the rollout's metrics
-        m = step_metrics_np(sgn * (ys - y0), us, sgn * (r - y0), cfg.plant.Ts, cfg.experiment.settling_band)
+        m = move_metrics(ys, us, r, y0, cfg.plant.Ts, cfg.experiment.settling_band)
         row = {"distance_mm": float(d), "start_mm": y0, "reference_mm": r, **{k: _finite_or_none(v) for k, v in m.items()}}
         if trajectories:
             row["y_mm"] = ys.tolist()

@@ -54,6 +54,7 @@ __all__ = [
     "metrics_update",
     "metrics_finalize",
     "step_metrics_np",
+    "move_metrics",
     "METRIC_NAMES",
     "FAILURE_REASONS",
     "failure_reasons",
@@ -223,6 +224,13 @@ def step_metrics_np(y, u, r: float, Ts: float, band: float = default_of(Experime
         "max_abs_u_pwm": float(np.max(np.abs(u))),
         "peak_to_peak_mm": float(np.ptp(y[-n_ss:])),
     }
+
+
+def move_metrics(y, u, r: float, y0: float, Ts: float, band: float) -> dict:
+    """The exact step metrics of a logged move from ``y0`` to ``r`` in its own direction (those of
+    the closed-loop rollout: a retract move is scored as the extending move it mirrors)."""
+    sgn = 1.0 if r >= y0 else -1.0
+    return step_metrics_np(sgn * (np.asarray(y) - y0), u, sgn * (r - y0), Ts, band)
 
 
 # ---------------------------------------------------------------------------------------------

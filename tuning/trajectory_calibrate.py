@@ -246,7 +246,7 @@ def calibrate_trajectories(cfg: Config, logged: dict, *, controller: str = "ng-c
                            seed: int = 0, log=None) -> TrajectoryCalibration:
     """The fit of the module docstring (``plant.kind`` decides what is fitted)."""
     from ngmpc_jax import controllers as registry
-    from ngmpc_jax.compare import move_metrics
+    from ngmpc_jax.metrics import move_metrics
 
     say = log or (lambda msg: None)
     ex = experiments_of(cfg, logged, source)
