@@ -214,8 +214,10 @@ def _hunting_line(cfg, mb: dict, ma: dict) -> str:
     line = (f"{verdict}: a limit cycle (peak to peak over the last second above {lim:g} mm) on {ha} of {n} held-out "
             f"plants (start: {hb} of {n}); median peak to peak {_fmt(pb)} mm at the start, {_fmt(pa)} mm tuned.")
     if cfg.plant.kind == "physics":
-        line += (" The plant is the physics model: the tuner's batch ran its smooth (tanh) friction, which cannot "
-                 "stick, while this Monte Carlo runs the exact stick/slip friction.")
+        held = {"lugre": "LuGre friction (bristles that hold the rod)", "exact": "exact stick/slip friction",
+                "smooth": "smooth (tanh) friction, which cannot stick"}[cfg.physics_plant.friction]
+        line += (" The plant is the physics model: the tuner's batch ran LuGre friction (smooth, and its bristles "
+                 f"hold the rod), and this Monte Carlo runs the config's {held}.")
     return line
 
 
