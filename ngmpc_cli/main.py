@@ -193,11 +193,11 @@ def _cmd_calibrate(args, cfg) -> None:
     from tuning import calibration_io as cio
     from tuning.physics_calibrate import calibrate
 
+    measured = load_measured(path)  # ConfigError naming the file and field, before any work
     if args.controller or args.gains:
         raise ConfigError(f"--{'controller' if args.controller else 'gains'}: only for a step log (columns "
                           f"experiment,time_s,r_mm,y_mm,u_pwm); {path} is a table of step metrics, one row per "
                           "controller and distance")
-    measured = load_measured(path)  # ConfigError naming the file and field, before any work
     cal = calibrate(cfg, measured, source=args.measured or "the paper's Table 2", n_random=args.n,
                     rounds=args.rounds, seed=args.seed, log=say)
     with atomic_dir(args.out) as tmp:

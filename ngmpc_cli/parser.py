@@ -134,8 +134,9 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_out(p, "write calibrated.toml and calibration.md (and calibration.json, calibration_<experiment>.png for a "
              "step log)")
     p.add_argument("--n", type=int, default=256, help="random candidates before the refinement, in [1, 100000] "
-                   "(default 256)")
-    p.add_argument("--rounds", type=int, default=8, help="refinement rounds of 64 candidates, in [0, 1000] (default 8)")
+                   "(default 256; for a step log on the linear model, shared by the 11 delays, at least 8 each)")
+    p.add_argument("--rounds", type=int, default=8, help="refinement rounds, in [0, 1000] (default 8), of 64 "
+                   "candidates (32 for a step log, per delay on the linear model)")
     p.add_argument("--seed", type=int, default=0, help="seed of the search, in [0, 2^32)")
     p.add_argument("--no-progress", action="store_true", help="no stage lines on stderr")
 

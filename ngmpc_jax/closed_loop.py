@@ -42,12 +42,13 @@ import jax.numpy as jnp
 
 from . import metrics as _m
 from . import plants, sharding
+from . import qp as _qp
 from .loop import LoopSpec
 from .perturbations import Perturbation, PerturbationStatic, encoder_inverse, nominal_perturbation, perturbed_measure
 
 __all__ = ["RolloutResult", "rollout", "rollout_jit", "LANES", "LoopSpec"]
 
-LANES = 8  # the scenario axis is padded to a multiple of this per device (see rollout)
+LANES = _qp.LANES  # the scenario axis is padded to a multiple of this per device (see rollout)
 
 
 class RolloutResult(NamedTuple):

@@ -357,7 +357,7 @@ def solve(qd: QPData, z_u, l, h, max_iter: int):
     return z, s
 
 
-LANES = 8  # one AVX-512 vector of float64 (the rollout pads its scenario axis the same way)
+LANES = 8  # one AVX-512 vector of float64 (closed_loop.LANES: the rollout pads its scenario axis the same way)
 
 
 @functools.partial(jax.jit, static_argnums=4)

@@ -2,8 +2,10 @@
 known truth: a physics rig with other valve and friction parameters than configs/physics.toml, and
 the linear model with a known drive gain, dead-zone and delay per experiment. The logs carry
 encoder quantisation (0.01 mm) and noise (0.005 mm); each holds an extending move from 0 and a
-retract move from 120 mm. The calibrated config is then checked by ngmpc compare, which simulates
-through ngmpc simulate, not through the calibration's batched rollout."""
+retract move from 120 mm. The physics fit's calibrated config is then checked by ngmpc compare,
+which simulates through ngmpc simulate, not through the calibration's batched rollout. The linear
+model's log is made by the same rollout and perturbation path the fit searches (tested against a
+plain NumPy plant in tests/test_perturbations.py), so that test shows the values are recovered."""
 
 import dataclasses
 import json
@@ -112,8 +114,9 @@ def test_physics_plant_from_a_step_log_recovers_the_rig(physics_rig_log, tmp_pat
 
 def test_perturbation_ranges_from_a_step_log_recover_each_experiment(arx_rig_log, tmp_path):
     out = tmp_path / "cal"
+    # a config whose own experiment starts away from 0 (the log's experiments are what is fitted)
     r = _cli("calibrate", PAPER, "--measured", str(arx_rig_log), "--controller", "cmpc", "--out", str(out),
-             "--no-progress")
+             "--no-progress", "--set", "experiment.start_mm=150", "--set", "experiment.distances_mm=[-50.0]")
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "calibration.json").read_text())
     assert res["fitted"] == "perturbations"
@@ -135,6 +138,8 @@ def test_perturbation_ranges_from_a_step_log_recover_each_experiment(arx_rig_log
 def test_a_table_takes_no_controller_and_a_bad_log_gets_one_line(physics_rig_log, tmp_path):
     r = _cli("calibrate", PHYSICS, "--controller", "cmpc", "--out", str(tmp_path / "a"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--controller" in r.stderr, r.stderr
+    r = _cli("calibrate", PHYSICS, "--gains", PAPER, "--measured", str(tmp_path / "none.csv"), "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and "none.csv" in r.stderr and "table of step metrics" not in r.stderr, r.stderr
     bad = tmp_path / "bad.csv"
     lines = physics_rig_log.read_text().splitlines()
     lines[7] = lines[7].rsplit(",", 1)[0] + ",abc"

@@ -93,13 +93,16 @@ def space_point(cfg: Config) -> dict:
             "bristle_stiffness_N_mm": pc.bristle_stiffness_N_mm, "bristle_damping_N_s_m": pc.bristle_damping_N_s_m}
 
 
-def candidate_plants(cfg: Config, cands: list, n_dist: int):
+def candidate_plants(cfg: Config, cands: list, n_dist: int, friction: str | None = None):
+    """The physics plants of ``cands`` (points of :data:`SPACE`; ``{}``: the config's own), each
+    repeated ``n_dist`` times, with ``friction`` (default: one that can stick, the config's LuGre
+    or else exact stick/slip)."""
     import jax
     import jax.numpy as jnp
 
     from ngmpc_jax.physics import physics_plant
 
-    fr = "lugre" if cfg.physics_plant.friction == "lugre" else "exact"  # a plant that can stick
+    fr = friction or ("lugre" if cfg.physics_plant.friction == "lugre" else "exact")  # a plant that can stick
     pcs = [dataclasses.replace(cfg.physics_plant, friction=fr, **candidate_fields(c)) for c in cands]
     pps = [physics_plant(pc, stroke_mm=cfg.plant.stroke_mm, supply_pressure_MPa=cfg.plant.supply_pressure_MPa,
                          Ts=cfg.plant.Ts) for pc in pcs]

@@ -39,7 +39,7 @@ from ngmpc_jax.config import Config, replace
 from .calibrate import BOUNDS, MAX_DELAY, perturbation_of
 from .physics_calibrate import candidate_config, candidate_plants, local_search, space_of, space_point
 
-__all__ = ["FIT_FAMILIES", "TrajectoryCalibration", "experiments_of", "trajectory_mse", "calibrate_trajectories",
+__all__ = ["FIT_FAMILIES", "fit_space", "TrajectoryCalibration", "experiments_of", "trajectory_mse", "calibrate_trajectories",
            "proposed_ranges", "write_outputs", "summary_line", "is_step_log"]
 
 # The families fitted per experiment on the linear plant (name, low, high, log scale). One dead-zone for both
@@ -51,6 +51,12 @@ __all__ = ["FIT_FAMILIES", "TrajectoryCalibration", "experiments_of", "trajector
 # gain (u_max - dz) / u_max and dz are the coordinates along and across that ridge (gain = drive u_max / (u_max - dz)).
 FIT_FAMILIES = (("drive", BOUNDS["gain"][0], 3.0, True), ("deadzone", 0.0, BOUNDS["deadzone_extend"][1], False),
                 ("delay", 0.0, float(MAX_DELAY), False))
+
+
+def fit_space(cfg: Config) -> tuple:
+    """:data:`FIT_FAMILIES` with the dead-zone below 0.9 u_max (a wider one leaves no drive to fit)."""
+    dz_hi = min(BOUNDS["deadzone_extend"][1], 0.9 * cfg.mpc.u_max)
+    return tuple((n, lo, dz_hi if n == "deadzone" else hi, log) for n, lo, hi, log in FIT_FAMILIES)
 RANGE_MARGIN = 0.1   # proposed ranges reach this fraction of their span (or of the value) beyond the fitted values
 
 
@@ -100,7 +106,10 @@ def experiments_of(cfg: Config, logged: dict, source: str) -> _Experiments:
 def _loop(cfg: Config, controller: str, steps: int):
     from ngmpc_jax.loop import LoopSpec
 
-    edits = {"experiment.duration_s": steps * cfg.plant.Ts, "experiment.start_mm": 0.0, "experiment.profile": []}
+    # the rollout takes each experiment's start and reference directly: the config's own experiment only has to
+    # stay valid with a start at 0
+    edits = {"experiment.duration_s": steps * cfg.plant.Ts, "experiment.start_mm": 0.0, "experiment.profile": [],
+             "experiment.distances_mm": [0.5 * cfg.plant.stroke_mm]}
     if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > steps * cfg.plant.Ts:  # (a rule ties them)
         edits["tuning.duration_s"] = steps * cfg.plant.Ts
     run = replace(cfg, edits)
@@ -112,7 +121,8 @@ def trajectory_mse(cfg: Config, ex: _Experiments, controller: str, params, n_can
     """``(n_cand, E)`` mean-square position error (mm^2) of each candidate on each experiment: the
     rollout's scenario ``c E + e`` is candidate ``c`` on experiment ``e``. ``plants`` (a batched
     physics plant, as :func:`candidate_plants` makes it) or ``perturbation`` (``(Perturbation,
-    PerturbationStatic)`` of the linear plant) say what the candidates are. With ``trajectories``
+    PerturbationStatic)`` of the linear plant, each leaf ``(n_cand E,)`` in that order) say what the
+    candidates are. With ``trajectories``
     also the simulated ``(ys, us)``, each ``(n_cand, E, T)``."""
     import jax.numpy as jnp
 
@@ -164,8 +174,11 @@ def _chunked(score, cands: list, chunk: int) -> np.ndarray:
 def _physics(cfg, ex, controller, params, rng, n_random, rounds, chunk, say):
     E = len(ex.names)
 
+    fr = cfg.physics_plant.friction   # the config's own (compare and simulate run it too)
+
     def score(cands):
-        return trajectory_mse(cfg, ex, controller, params, len(cands), plants=candidate_plants(cfg, cands, E)).mean(1)
+        plants = candidate_plants(cfg, cands, E, friction=fr)
+        return trajectory_mse(cfg, ex, controller, params, len(cands), plants=plants).mean(1)
 
     space = space_of(cfg)
     start = {k: v for k, v in space_point(cfg).items() if k in {n for n, *_ in space}}
@@ -178,22 +191,26 @@ def _physics(cfg, ex, controller, params, rng, n_random, rounds, chunk, say):
 
 def _pert_values(c: dict, u_max: float) -> dict:
     dz = c["deadzone"]
-    return {"gain": c["drive"] * u_max / max(u_max - dz, 1e-9), "deadzone_extend": dz, "deadzone_retract": dz, "coulomb": 0.0, "stiction": 0.0,
+    # dz <= 0.9 u_max (fit_space), so the gain stays finite
+    return {"gain": c["drive"] * u_max / (u_max - dz), "deadzone_extend": dz, "deadzone_retract": dz, "coulomb": 0.0,
+            "stiction": 0.0,
             "delay": float(np.round(c["delay"])), "gain_extend": 1.0, "gain_retract": 1.0}
 
 
-def proposed_ranges(fitted: dict) -> dict:
+def proposed_ranges(fitted: dict, space: tuple = FIT_FAMILIES) -> dict:
     """``[perturbations]`` distributions (as TOML tables) covering the values fitted per experiment,
-    each reaching :data:`RANGE_MARGIN` of the span (or of the value, for one experiment) beyond them;
-    the delay as a choice of the whole samples seen, equally likely."""
+    each reaching :data:`RANGE_MARGIN` of the span (or of the value, for one experiment) beyond them,
+    within the ranges searched; the delay as a choice of the whole samples seen, equally likely."""
     out = {}
     vals = list(fitted.values())
+    dz_hi = dict((n, hi) for n, _, hi, _ in space)["deadzone"]
+    bounds = {"gain": (1e-3, math.inf), "deadzone_extend": (0.0, dz_hi), "deadzone_retract": (0.0, dz_hi)}
     for fam in ("gain", "deadzone_extend", "deadzone_retract"):
         v = np.array([x[fam] for x in vals], np.float64)
         lo, hi = float(v.min()), float(v.max())
         pad = RANGE_MARGIN * ((hi - lo) or abs(hi) or 1.0)
-        out[fam] = {"dist": "uniform", "low": max(0.0, lo - pad) if fam != "gain" else max(1e-3, lo - pad),
-                    "high": hi + pad}
+        b_lo, b_hi = bounds[fam]
+        out[fam] = {"dist": "uniform", "low": max(b_lo, lo - pad), "high": min(b_hi, hi + pad)}
     seen = sorted({int(x["delay"]) for x in vals})
     out["delay"] = {"dist": "choice", "values": [float(d) for d in seen], "p": [1.0 / len(seen)] * len(seen)}
     for fam in ("gain_extend", "gain_retract"):   # the fitted gain is each move's own
@@ -209,7 +226,7 @@ def _perturbations(cfg, ex, controller, params, rng, n_random, rounds, chunk, sa
 
     plant = plant_from_config(cfg.plant)
     companion = is_companion(np.asarray(plant.Ap), np.asarray(plant.Bp))
-    fitted, n_eval = {}, 0
+    fitted, n_eval, space = {}, 0, fit_space(cfg)
     for e, name in enumerate(ex.names):
         one = dataclasses.replace(ex, names=(name,), start=ex.start[e:e + 1], ref=ex.ref[e:e + 1],
                                   length=ex.length[e:e + 1], y=ex.y[e:e + 1], mask=ex.mask[e:e + 1])
@@ -230,15 +247,19 @@ def _perturbations(cfg, ex, controller, params, rng, n_random, rounds, chunk, sa
             def score_d(cs, delay=delay, score=score):
                 return _chunked(score, [dict(c, delay=float(delay)) for c in cs], chunk)
 
-            c, sc, n = local_search(score_d, FIT_FAMILIES[:2], [{"drive": 1.0, "deadzone": 0.0}], rng, n_random=per,
+            c, sc, n = local_search(score_d, space[:2], [{"drive": 1.0, "deadzone": 0.0}], rng, n_random=per,
                                     rounds=rounds, per_round=chunk, elite=6, spread=0.35, log=lambda m: None)
             n_eval += n
             if sc < best_score:
                 best, best_score = dict(c, delay=float(delay)), sc
         fitted[name] = _pert_values(best, cfg.mpc.u_max)
-    ranges = proposed_ranges(fitted)
+        at = [n for n, lo, hi, _ in space if n != "delay" and min(best[n] - lo, hi - best[n]) <= 0.01 * (hi - lo)]
+        if at:
+            say(f"warning: experiment {name}: {', '.join(at)} fitted at the edge of its range ({best}); the log may "
+                "not be of a plant like this model")
+    ranges = proposed_ranges(fitted, space)
     cal = replace(cfg, {f"perturbations.{k}": v for k, v in ranges.items()})
-    return cal, fitted, FIT_FAMILIES, ranges, n_eval
+    return cal, fitted, space, ranges, n_eval
 
 
 def calibrate_trajectories(cfg: Config, logged: dict, *, controller: str = "ng-cmpc", params=None,
@@ -278,9 +299,9 @@ def _simulated(cfg: Config, ex: _Experiments, controller: str, params, fitted):
     from ngmpc_jax.model import plant_from_config
     from ngmpc_jax.perturbations import is_companion
 
-    if fitted is None:
+    if fitted is None:   # the config's own physics plant, friction and dead volumes as it gives them
         out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True,
-                             plants=candidate_plants(cfg, [space_point(cfg)], len(ex.names)))
+                             plants=candidate_plants(cfg, [{}], len(ex.names), friction=cfg.physics_plant.friction))
     elif not fitted:
         out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True)
     else:
@@ -313,7 +334,9 @@ def calibration_md(cal: TrajectoryCalibration) -> str:
     for i, e in enumerate(cal.experiments):
         L.append(f"| {e['experiment']} | {e['start_mm']:g} | {e['distance_mm']:+g} | {cal.rms_before[i]:.4f} | "
                  f"{cal.rms_after[i]:.4f} |")
-    L += ["", "## Step metrics, measured and simulated on the calibrated config", "",
+    sim_on = ("on the calibrated config" if cal.fitted == "physics_plant"
+              else "with each experiment's own fitted values (the calibrated config's ranges cover them)")
+    L += ["", f"## Step metrics, measured and simulated {sim_on}", "",
           "| experiment | " + " | ".join(METRIC_NAMES) + " |", "|---" * (len(METRIC_NAMES) + 1) + "|"]
     for e in cal.experiments:
         L.append(f"| {e['experiment']} | " + " | ".join(f"{f(e['measured'][k])} / {f(e['simulated'][k])}"
@@ -335,9 +358,10 @@ def calibration_md(cal: TrajectoryCalibration) -> str:
 
 
 def _toml_table(v: dict) -> str:
+    """A TOML inline table that loads back to the same values (numbers in full)."""
     def val(x):
-        return "[" + ", ".join(f"{y:.6g}" for y in x) + "]" if isinstance(x, list) else (
-            f'"{x}"' if isinstance(x, str) else f"{x:.6g}")
+        return "[" + ", ".join(repr(float(y)) for y in x) + "]" if isinstance(x, list) else (
+            f'"{x}"' if isinstance(x, str) else repr(float(x)))
     return "{" + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + "}"
 
 
