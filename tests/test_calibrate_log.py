@@ -132,6 +132,8 @@ def test_perturbation_ranges_from_a_step_log_recover_each_experiment(arx_rig_log
     assert gain.dist == "uniform" and gain.low <= 0.7 * 1.03 and gain.high >= 0.9 * 0.97
     assert sorted(cal.perturbations.get("delay").values) == [1.0, 2.0]
     assert cal.perturbations.get("coulomb").value == 0.0   # carried by the dead-zone
+    gain_line = next(ln for ln in (out / "calibrated.toml").read_text().splitlines() if ln.startswith("gain ="))
+    assert gain_line.endswith("# fitted by ngmpc calibrate to steps.csv"), gain_line   # not the old value's comment
     assert (cal.mpc, cal.plant) == (ng.load_config(PAPER).mpc, ng.load_config(PAPER).plant)
 
 

@@ -377,7 +377,8 @@ def write_outputs(folder, cal: TrajectoryCalibration) -> None:
     what = "[physics_plant]" if cal.fitted == "physics_plant" else "[perturbations] ranges"
     head = (f"# {Path(cal.cfg.source).name} with {what} fitted by `ngmpc calibrate` to the step log {cal.source}\n"
             "# (calibration.md: every experiment's trajectory error before and after).\n\n")
-    (folder / "calibrated.toml").write_text(config_like_source(cal.cfg, head))
+    (folder / "calibrated.toml").write_text(config_like_source(cal.cfg, head, note=f"fitted by ngmpc calibrate to "
+                                                                                   f"{Path(cal.source).name}"))
     (folder / "calibration.md").write_text(calibration_md(cal))
     write_json(folder / "calibration.json", {
         "config": cal.cfg.source, "measured": cal.source, "fitted": cal.fitted, "controller": cal.controller,

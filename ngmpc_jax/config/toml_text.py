@@ -112,9 +112,9 @@ def _balanced(text: str) -> bool:
 _DELETE = object()
 
 
-def _edit(lines: list[str], path: tuple, value) -> bool:
+def _edit(lines: list[str], path: tuple, value, note: str | None = None) -> bool:
     """Set ``path`` (section..., key) to ``value`` in ``lines`` (remove it for ``_DELETE``); False if this
-    editor cannot."""
+    editor cannot. ``note`` replaces the line's comment (which described the old value)."""
     section, key = ".".join(path[:-1]), path[-1]
     current, last_key, found_header = None, None, None
     for i, line in enumerate(lines):
@@ -139,6 +139,8 @@ def _edit(lines: list[str], path: tuple, value) -> bool:
             del lines[i:end + 1]
             return True
         old_value, comment = _split_comment(lines[end] if end > i else m.group(4))
+        if note is not None:
+            comment = " # " + note
         new = f"{m.group(1)}{key}{m.group(3)}{format_value(value)}"
         if comment:   # keep the comment's column where the new value leaves room
             column = len(line) - len(m.group(4)) + len(old_value) + (len(comment) - len(comment.lstrip()))
@@ -156,9 +158,10 @@ def _edit(lines: list[str], path: tuple, value) -> bool:
     return False
 
 
-def config_like_source(cfg, header: str = "", source_text: str | None = None) -> str:
+def config_like_source(cfg, header: str = "", source_text: str | None = None, note: str | None = None) -> str:
     """``cfg`` as TOML text: its source file (``cfg.source``, or ``source_text``) edited for the values
-    that differ, comments kept, after ``header``; :func:`compact_toml` if that cannot be done."""
+    that differ, comments kept (on the edited lines: ``note``, where given), after ``header``;
+    :func:`compact_toml` if that cannot be done."""
     from .parse import parse_config
     from .toml_io import config_to_dict
 
@@ -173,7 +176,7 @@ def config_like_source(cfg, header: str = "", source_text: str | None = None) ->
                 and not any(p[:i] in new_leaves for i in range(1, len(p)))]
         for path, v in list(new_leaves.items()) + [(p, _DELETE) for p in gone]:
             if v is _DELETE or path not in old or old[path] != v:
-                if not _edit(lines, path, v):
+                if not _edit(lines, path, v, note):
                     raise ValueError(f"cannot edit {'.'.join(path)}")
         new = "\n".join(lines) + "\n"
         if config_to_dict(parse_config(tomllib.loads(new), cfg.source)) != want:
