@@ -98,6 +98,6 @@ def test_search_never_picks_a_non_finite_score():
     """A candidate scored nan (e.g. a plant that never moves: its identification fit is 0/0) loses."""
     space = (("a", 0.0, 1.0, False),)
     score = lambda cs: np.asarray([np.nan if c["a"] < 0.5 else c["a"] for c in cs])  # noqa: E731
-    best, s, n = pc._search(score, space, [{"a": 0.1}], np.random.default_rng(0), n_random=20, rounds=2,
+    best, s, n = pc.local_search(score, space, [{"a": 0.1}], np.random.default_rng(0), n_random=20, rounds=2,
                             per_round=8, elite=2, spread=0.2, log=lambda m: None)
     assert best["a"] >= 0.5 and s == best["a"] and math.isfinite(s) and n == 37
