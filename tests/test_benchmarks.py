@@ -68,6 +68,7 @@ def test_tuning_benchmark_smoke():
     assert out["loss_s"] > 0 and out["forward_s"] > 0 and out["reverse_s"] > 0
 
 
+@pytest.mark.slow   # 54 s: the batch script over three configs (the CLI tune test covers the tuner itself)
 def test_tune_batch_script(tmp_path):
     cfgs = tmp_path / "cfgs"
     cfgs.mkdir()
