@@ -42,7 +42,6 @@ def laguerre_direct(alpha, N, length):
 
 def omega_psi_direct(A, B, C, alpha, R, N, Np):
     """Omega and Psi from eqs. (12)-(14): Y = F x + Phi dU with dU = Lstack eta, Q = C^T C."""
-    n = A.shape[0]
     F = np.vstack([C @ np.linalg.matrix_power(A, m) for m in range(1, Np + 1)])  # (Np, n)
     Phi = np.zeros((Np, Np))
     for i in range(Np):

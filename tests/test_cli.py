@@ -1,7 +1,6 @@
 """The ``ngmpc`` command: outputs, and one-line errors with exit code 2 for every bad input."""
 
 import json
-import math
 import subprocess
 import sys
 

@@ -6,7 +6,6 @@ import scipy.signal
 from jax.test_util import check_grads
 import jax.numpy as jnp
 
-import ngmpc_jax as ng
 from ngmpc_jax import dmpc, laguerre, model, observer
 from ngmpc_jax.nonlinear_gain import k_nl, k_nl_max
 

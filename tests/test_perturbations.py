@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import ngmpc_jax as ng
 from ngmpc_jax import perturbations as P
 from ngmpc_jax.model import plant_init
 from ngmpc_jax.stability import closed_loop_charpoly, controller_tf, jury_stable, tf_numerator

@@ -6,7 +6,6 @@ References are independent of the code under test: central finite differences,
 problem.
 """
 
-import dataclasses
 import itertools
 import json
 import subprocess
@@ -20,7 +19,7 @@ import scipy.linalg
 from jax.test_util import check_grads
 
 import ngmpc_jax as ng
-from ngmpc_jax.config import ConfigError, load_config
+from ngmpc_jax.config import load_config
 from ngmpc_jax.stability import closed_loop_matrix
 from tuning.grid import grid_points, grid_search, pareto_front
 from tuning.objective import noise_gain, stability_radii

@@ -1,6 +1,5 @@
 """The tuner's parameter map and objective aggregation (first pieces of the tuning issue)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
