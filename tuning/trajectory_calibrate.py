@@ -253,7 +253,9 @@ def _perturbations(cfg, ex, controller, params, rng, n_random, rounds, chunk, sa
             if sc < best_score:
                 best, best_score = dict(c, delay=float(delay)), sc
         fitted[name] = _pert_values(best, cfg.mpc.u_max)
-        at = [n for n, lo, hi, _ in space if n != "delay" and min(best[n] - lo, hi - best[n]) <= 0.01 * (hi - lo)]
+        # at the edge of what was searched (a dead-zone of 0 is a plant without one, not an edge)
+        at = [n for n, lo, hi, _ in space if n != "delay" and (hi - best[n] <= 0.01 * (hi - lo) or (
+              n == "drive" and best[n] - lo <= 0.01 * (hi - lo)))]
         if at:
             say(f"warning: experiment {name}: {', '.join(at)} fitted at the edge of its range ({best}); the log may "
                 "not be of a plant like this model")
