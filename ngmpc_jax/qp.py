@@ -43,11 +43,11 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
-from . import dual_qp
+from . import dual_qp, sharding
 from ._soa import dot, matvec
 
-__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "SearchState", "row_bounds",
-           "default_iterations", "n_rows"]
+__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "SearchState",
+           "row_bounds", "default_iterations", "n_rows"]
 
 
 class QPData(NamedTuple):
@@ -375,10 +375,7 @@ def solve_batch(qd: QPData, z_u, l, h, max_iter: int):
     into FMA instructions (round-off of 1e-12 relative; see docs/qp.md).
     """
     B = z_u.shape[0]
-    pad = (-B) % LANES
-    if pad:
-        grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)  # noqa: E731
-        qd, z_u, l, h = jax.tree.map(grow, (qd, z_u, l, h))
+    qd, z_u, l, h = sharding.pad_batch((qd, z_u, l, h), (-B) % LANES)
     z, s = _solve_lanes(qd, z_u, l, h, max_iter)
     return jax.tree.map(lambda a: a[:B], (z, s))
 
