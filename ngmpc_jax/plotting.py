@@ -14,6 +14,13 @@ from .config import ExperimentConfig, default_of  # noqa: E402
 __all__ = ["plot_step_responses"]
 
 
+def _save(fig, path) -> None:
+    """Lay out, write at 120 dpi and close: how every figure of the package ends."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _step_figure():
     """A position panel over a valve-command panel, sharing the time axis (the paper's Figure 8 layout)."""
     return plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
@@ -27,9 +34,7 @@ def _finish_step_figure(fig, ax_y, ax_u, path, title: str) -> None:
     ax_u.set_ylabel("u [PWM counts]")
     ax_u.set_xlabel("time [s]")
     ax_u.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_step_responses(path, Ts: float, results: list[dict], title: str) -> None:
@@ -116,9 +121,7 @@ def plot_envelope(path, envelope: dict, title: str,
     ax.set_title(title)
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_failures(path, failures: dict, n: int, title: str, failed: int | None = None) -> None:
@@ -184,9 +187,7 @@ def plot_loss(path, losses: np.ndarray, best_restart: int, title: str) -> None:
     ax.set_title(title)
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], env_before: dict, env_after: dict,
@@ -220,9 +221,7 @@ def plot_before_after(path, Ts: float, before: list[dict], after: list[dict], en
     ax_e.set_title("held-out perturbed plants: median and p5-p95" if env_before or env_after
                    else "held-out envelope: not drawn for a reference profile")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_pareto(path, points: dict, front: np.ndarray, labels: tuple[str, str, str], title: str, *,
@@ -273,9 +272,7 @@ def plot_knl(path, k: float, e_max: float, title: str) -> None:
     ax.set_title(title)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_controllers(path, Ts: float, runs: dict, distance: float, title: str) -> None:
@@ -325,9 +322,7 @@ def plot_compare(path, t, r, y_meas, u_meas, y_sim, u_sim, title: str) -> None:
     ax_y.grid(alpha=0.3)
     ax_u.set_ylabel("u [PWM counts]")
     ax_u.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_calibration_trajectory(path, t, r, y_meas, y_before, y_after, title: str) -> None:
@@ -347,6 +342,4 @@ def plot_calibration_trajectory(path, t, r, y_meas, y_before, y_after, title: st
     ax_y.set_title(title)
     ax_y.legend(loc="best", fontsize=8)
     ax_y.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
