@@ -39,8 +39,8 @@ from ngmpc_jax.config import Config, replace
 from .calibrate import BOUNDS, MAX_DELAY, perturbation_of
 from .physics_calibrate import candidate_config, candidate_plants, local_search, space_of, space_point
 
-__all__ = ["FIT_FAMILIES", "fit_space", "TrajectoryCalibration", "experiments_of", "trajectory_mse", "calibrate_trajectories",
-           "proposed_ranges", "write_outputs", "summary_line", "is_step_log"]
+__all__ = ["FIT_FAMILIES", "fit_space", "TrajectoryCalibration", "experiments_of", "trajectory_mse",
+           "calibrate_trajectories", "proposed_ranges", "write_outputs", "summary_line", "is_step_log"]
 
 # The families fitted per experiment on the linear plant (name, low, high, log scale). One dead-zone for both
 # directions: a step log excites the moving direction and the small corrections of the other one alike. The
@@ -192,9 +192,24 @@ def _physics(cfg, ex, controller, params, rng, n_random, rounds, chunk, say):
 def _pert_values(c: dict, u_max: float) -> dict:
     dz = c["deadzone"]
     # dz <= 0.9 u_max (fit_space), so the gain stays finite
-    return {"gain": c["drive"] * u_max / (u_max - dz), "deadzone_extend": dz, "deadzone_retract": dz, "coulomb": 0.0,
-            "stiction": 0.0,
-            "delay": float(np.round(c["delay"])), "gain_extend": 1.0, "gain_retract": 1.0}
+    return {"gain": c["drive"] * u_max / (u_max - dz), "deadzone_extend": dz, "deadzone_retract": dz,
+            "coulomb": 0.0, "stiction": 0.0, "delay": float(np.round(c["delay"])), "gain_extend": 1.0,
+            "gain_retract": 1.0}
+
+
+def _linear_perturbation(cfg: Config, vals: list, companion: bool):
+    """``(Perturbation, PerturbationStatic)`` of the linear plant, scenario ``i`` perturbed by
+    ``vals[i]`` (:func:`_pert_values`), with the config's end stops."""
+    pert, ps = perturbation_of({k: np.array([v[k] for v in vals]) for k in vals[0]}, len(vals), cfg.plant.stroke_mm)
+    return pert, dataclasses.replace(ps, companion=companion, end_stops=cfg.perturbations.end_stops)
+
+
+def _companion(cfg: Config) -> bool:
+    from ngmpc_jax.model import plant_from_config
+    from ngmpc_jax.perturbations import is_companion
+
+    plant = plant_from_config(cfg.plant)
+    return is_companion(np.asarray(plant.Ap), np.asarray(plant.Bp))
 
 
 def proposed_ranges(fitted: dict, space: tuple = FIT_FAMILIES) -> dict:
@@ -221,22 +236,15 @@ def proposed_ranges(fitted: dict, space: tuple = FIT_FAMILIES) -> dict:
 
 
 def _perturbations(cfg, ex, controller, params, rng, n_random, rounds, chunk, say):
-    from ngmpc_jax.model import plant_from_config
-    from ngmpc_jax.perturbations import is_companion
-
-    plant = plant_from_config(cfg.plant)
-    companion = is_companion(np.asarray(plant.Ap), np.asarray(plant.Bp))
+    companion = _companion(cfg)
     fitted, n_eval, space = {}, 0, fit_space(cfg)
     for e, name in enumerate(ex.names):
         one = dataclasses.replace(ex, names=(name,), start=ex.start[e:e + 1], ref=ex.ref[e:e + 1],
                                   length=ex.length[e:e + 1], y=ex.y[e:e + 1], mask=ex.mask[e:e + 1])
 
         def score(cands, one=one):
-            vals = [_pert_values(c, cfg.mpc.u_max) for c in cands]
-            pert, ps = perturbation_of({k: np.array([v[k] for v in vals]) for k in vals[0]}, len(cands),
-                                       cfg.plant.stroke_mm)
-            ps = dataclasses.replace(ps, companion=companion, end_stops=cfg.perturbations.end_stops)
-            return trajectory_mse(cfg, one, controller, params, len(cands), perturbation=(pert, ps))[:, 0]
+            pert = _linear_perturbation(cfg, [_pert_values(c, cfg.mpc.u_max) for c in cands], companion)
+            return trajectory_mse(cfg, one, controller, params, len(cands), perturbation=pert)[:, 0]
 
         # each whole-sample delay in turn (a discrete coordinate defeats the local search), (drive, dead-zone) searched
         per = max(8, n_random // (MAX_DELAY + 1))
@@ -298,9 +306,6 @@ def _simulated(cfg: Config, ex: _Experiments, controller: str, params, fitted):
     """``(mse, ys, us)``, each with the experiment axis first: the config's physics plant
     (``fitted`` None), or the linear plant with experiment ``e`` perturbed by ``fitted[name_e]``
     (``{}``: nominal)."""
-    from ngmpc_jax.model import plant_from_config
-    from ngmpc_jax.perturbations import is_companion
-
     if fitted is None:   # the config's own physics plant, friction and dead volumes as it gives them
         out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True,
                              plants=candidate_plants(cfg, [{}], len(ex.names), friction=cfg.physics_plant.friction))
@@ -308,13 +313,8 @@ def _simulated(cfg: Config, ex: _Experiments, controller: str, params, fitted):
         out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True)
     else:
         # one candidate, experiment e with its own perturbation: scenario e of the rollout
-        vals = [fitted[n] for n in ex.names]
-        pert, ps = perturbation_of({k: np.array([v[k] for v in vals]) for k in vals[0]}, len(vals),
-                                   cfg.plant.stroke_mm)
-        plant = plant_from_config(cfg.plant)
-        ps = dataclasses.replace(ps, companion=is_companion(np.asarray(plant.Ap), np.asarray(plant.Bp)),
-                                 end_stops=cfg.perturbations.end_stops)
-        out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True, perturbation=(pert, ps))
+        pert = _linear_perturbation(cfg, [fitted[n] for n in ex.names], _companion(cfg))
+        out = trajectory_mse(cfg, ex, controller, params, 1, trajectories=True, perturbation=pert)
     return tuple(a[0] for a in out)
 
 
