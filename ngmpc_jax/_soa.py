@@ -9,7 +9,10 @@ fused elementwise loop over the batch instead of small batched matrix products.
 
 from __future__ import annotations
 
-__all__ = ["matvec", "dot", "to_tuple", "split"]
+import jax
+import jax.numpy as jnp
+
+__all__ = ["matvec", "dot", "to_tuple", "split", "computed_once"]
 
 
 def dot(row, x):
@@ -39,3 +42,24 @@ def split(M):
 def to_tuple(v):
     """Split a 1-D array into a tuple of scalars."""
     return tuple(v[i] for i in range(v.shape[0]))
+
+
+def computed_once(ref, *xs) -> tuple:
+    """``xs`` unchanged, bit for bit, but each computed once per sample by XLA's CPU backend.
+
+    XLA's CPU fusion gives every output of the scanned loop body its own kernel and copies
+    every *cheap* elementwise producer into each kernel that reads it. The controller's ``du``
+    feeds the command, the four observer states and the metrics, so before this each of those
+    kernels recomputed the whole law with its input checks: 795 elementwise operations per
+    scenario-step where the law has about 130 (``python -m benchmarks.loop_profile``). XLA does
+    not duplicate an expensive producer such as a floating-point division: it gets a kernel of
+    its own whose result the consumers read. So each ``x`` is divided by a ``one`` that is 1 at
+    run time but that XLA cannot fold: ``(bits(ref) | 1) & 1``, 1 for every bit pattern of
+    ``ref``. ``x / 1`` is exact in IEEE 754 for every ``x`` (NaN, infinities and -0 included),
+    so the numbers do not change; gradients pass through unchanged (``d(x / 1) = dx``).
+    Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
+    """
+    ref = jnp.asarray(ref)
+    ib = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[ref.dtype.itemsize]
+    one_i = (jax.lax.bitcast_convert_type(ref, ib) | 1) & 1
+    return tuple(x / one_i.astype(jnp.asarray(x).dtype) for x in xs)

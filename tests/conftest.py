@@ -12,8 +12,8 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # On CI (CI=true) the property tests draw a fixed set of examples: a clean clone has no example
 # database, and a red build must not depend on the draw. Locally they stay random (and remember
-# failures). A local random run found one QP instance (seed 1375, m 6, no rates, scale 138) whose
-# answer violates a future-sample bound by 4e-5 PWM counts; see the project notes.
+# failures). A local random run once found a QP instance (seed 1375, m 6, no rates) that the old
+# solver got wrong; it is in tests/data/qp_hard_cases.json and test_qp.py checks it.
 from hypothesis import settings as _hyp_settings  # noqa: E402
 
 _hyp_settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
@@ -35,3 +35,21 @@ def paper_design(paper_cfg):
     params = ngmpc_jax.params_from_config(paper_cfg)
     static = ngmpc_jax.static_from_config(paper_cfg)
     return plant, params, static, ngmpc_jax.make_design(plant, params, static)
+
+
+# Parametrisations that run in the slow pass only (``-m slow``): the default suite keeps the same
+# test on its other case (m1: the same code without the QP in the loop). They
+# were among the heaviest of the default suite (20-32 s each, --durations on 2026-12-22), which
+# must stay under 15 minutes on a clean clone; CI's slow pass runs them.
+SLOW_CASES = {
+    "tests/test_bumpless.py::test_verify_reads_files_without_the_starts_and_refuses_half_of_them[m3_rate]",
+    "tests/test_export.py::test_whitespace_only_edits_are_accepted[m3_rate]",
+    "tests/test_export.py::test_signed_files[m3_rate]",
+}
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects: the mark must be there when it does
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid in SLOW_CASES:
+            item.add_marker(pytest.mark.slow)

@@ -152,6 +152,10 @@ def test_loop_profile_smoke():
     out = bench("loop_profile", "--batch", 16, "--steps", 10)
     assert out["kernels_per_sample"] >= 1 and out["ops_per_scenario_step"] >= out["kernels_per_sample"]
     assert len(out["ops_per_kernel"]) == out["kernels_per_sample"]
+    # Not a timing: the law computed once per sample (_soa.computed_once), not once per kernel.
+    # 278 on jax 0.10.2's CPU backend; 795 when every observer kernel recomputed it.
+    if out["backend"] == "cpu":
+        assert out["ops_per_scenario_step"] < 400, out["ops_per_kernel"]
 
 
 def test_numpy_loop_benchmark_smoke():

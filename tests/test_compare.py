@@ -118,6 +118,7 @@ def test_retract_moves_from_anywhere_in_the_stroke(tmp_path):
         assert row["overshoot_pct"] < 50.0 and row["rise_time_s"] is not None
 
 
+@pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_simulate_and_montecarlo_run_an_exported_gain_file_and_say_so(tmp_path):
     """--gains gains.json (the verified file) runs the same controller as the config it was
     exported from: simulate's metrics equal the config's own; metrics.json and summary.json

@@ -107,6 +107,7 @@ def test_nonlinear_gain_matches_paper():
     assert float(k_nl(0.3, 0.0, 0.1)) == 1.0  # k = 0 is CMPC
 
 
+@pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_grads_of_kmpc_in_R_and_alpha(paper_design):
     _, _, _, d = paper_design
 

@@ -164,6 +164,7 @@ def test_physics_config_errors_name_the_field():
         load_config(PHYSICS, ["montecarlo.hunting_limit_mm=0"])
 
 
+@pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_tuner_batch_runs_the_lugre_physics_plant():
     """The tuner's batch holds the physics plant with its LuGre friction (smooth, and it can stick), and its loss has a
     finite gradient that agrees with central differences along a random direction."""

@@ -77,6 +77,7 @@ def test_calibrate_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert "plant.kind" in capsys.readouterr().err and not out.exists()
 
 
+@pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_calibrate_writes_a_loadable_config_and_every_cell(tmp_path, capsys):
     """A minimal search (the config's own plant and one random candidate, no refinement): the outputs,
     a calibrated.toml that loads with the fitted values, and a calibration.md row for each measured cell."""

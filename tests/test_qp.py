@@ -279,6 +279,7 @@ class _CQP:
         self.lib = None
 
 
+@pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_jax_numpy_realtime_and_c_agree_on_the_hard_cases(tmp_path):
     for j, case in enumerate(HARD[::7]):
         static, d, xs, u_prev = _hard(case)

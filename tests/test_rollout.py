@@ -304,3 +304,27 @@ def test_a_scenario_gives_the_same_bits_alone_and_in_any_batch(paper_cfg, paper_
             assert np.array_equal(alone[n][0], full[n][i], equal_nan=True), (i, n, alone[n][0], full[n][i])
             if i < 9:
                 assert np.array_equal(nine[n][i], full[n][i], equal_nan=True), (i, n)
+
+
+def test_computed_once_changes_no_bit_of_any_value():
+    """x / one with the opaque one is x, bit for bit, for every class of float (NaN's sign and
+    payload aside, which no caller reads), and one is 1 for every bit pattern of its reference."""
+    from ngmpc_jax._soa import computed_once
+
+    for dt, it in ((np.float32, np.int32), (np.float64, np.int64)):
+        info = np.finfo(dt)
+        xs = np.array([0.0, -0.0, 1.0, -1.5, info.tiny, info.tiny / 4, -info.tiny / 8, info.max, -info.max,
+                       np.inf, -np.inf, 255.0, 1e-30, 3.3e3], dt)
+        rng = np.random.default_rng(0)
+        xs = np.concatenate([xs, (rng.standard_normal(500) * 10.0 ** rng.integers(-30, 30, 500)).astype(dt)])
+        assert xs.dtype == dt
+        refs = np.concatenate([xs, np.array([np.nan, -np.nan], dt),
+                               rng.integers(np.iinfo(it).min, np.iinfo(it).max, 200, dtype=it).view(dt)])
+        f = jax.jit(jax.vmap(lambda r, x: computed_once(r, x, -x)[0:2]))
+        for r in refs[:50]:
+            a, b = f(np.full_like(xs, r), xs)
+            assert np.asarray(a).tobytes() == xs.tobytes() and np.asarray(b).tobytes() == (-xs).tobytes(), (dt, r)
+        a, _ = f(refs, np.ones_like(refs))
+        assert np.all(np.asarray(a) == 1.0)
+        (n,) = computed_once(dt(1.0), dt(np.nan))
+        assert np.isnan(n)
