@@ -274,11 +274,15 @@ def main(argv=None) -> int:
     import ngmpc_jax as ng
     from tuning.problem import make_problem
 
-    cfg = ng.load_config(args.config, args.overrides)
     from tuning.population import flatten
     from tuning.schedule import make_schedule
 
-    prob = make_problem(cfg) if args.schedule == 1 else make_schedule(cfg, args.schedule)
+    try:
+        cfg = ng.load_config(args.config, args.overrides)
+        prob = make_problem(cfg) if args.schedule == 1 else make_schedule(cfg, args.schedule)
+    except (ng.ConfigError, OSError) as e:
+        print(f"python -m benchmarks.tuners: {e}", file=sys.stderr)
+        return 2
     n = int(flatten(prob.theta0()).size)
     curves = {m: {} for m in args.methods}
     for seed in args.seeds:
