@@ -92,10 +92,9 @@ def _batched(prob, popsize: int):
 
     import jax
 
-    # A schedule's evaluation (a vmap over the distance groups inside the vmap over candidates)
-    # hung in XLA's CPU runtime when sharded over two host devices (jax 0.10.2, every thread in
-    # a futex wait); it runs on one device, as the peers' single-candidate calls do.
-    run = batched_loss(prob.loss, prob.certified, jax.devices()[:1] if hasattr(prob, "parts") else None)
+    # On a CPU, batched_loss evaluates on one device (sharded over two host devices, LAPACK's
+    # batched eigenvalues deadlocked), as the peers' single-candidate calls do.
+    run = batched_loss(prob.loss, prob.certified)
     th = prob.theta0()
     t = time.perf_counter()
     np.asarray(run(unflatten(np.tile(flatten(th), (popsize, 1)), th), prob.data())[0])

@@ -2,6 +2,8 @@
 against known optima, per-candidate evaluations, the Jury test and hand-computed ranges."""
 
 import math
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -197,3 +199,35 @@ def test_gain_schedule_is_the_weighted_mean_of_separate_problems():
     assert ref[0] != pytest.approx(ref[1], rel=1e-6)
     with pytest.raises(ng.ConfigError, match="divisible"):
         split_distances([1.0, 2.0, 3.0], 2)
+
+
+_TWO_DEVICE_EVALUATION = """
+from ngmpc_jax.hostdevices import use_host_devices
+use_host_devices(2)
+import jax, numpy as np
+import ngmpc_jax as ng
+from tuning.problem import make_problem
+from tuning.population import batched_loss, flatten, unflatten
+assert len(jax.devices()) == 2
+prob = make_problem(ng.load_config("configs/paper.toml", ["experiment.distances_mm=[40.0, 80.0, 120.0, 160.0]"]))
+th = prob.theta0()
+f = np.asarray(batched_loss(prob.loss, prob.certified)(unflatten(np.tile(flatten(th), (24, 1)), th), prob.data())[0])
+print("ok", float(f[0]))
+"""
+
+
+def test_a_generation_on_two_host_devices_finishes():
+    """Sharded over two host CPU devices, the batched evaluation deadlocked on every try (both
+    intra-op threads waiting inside LAPACK geev's ParallelBatchMap): on a CPU it runs on one."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        p = subprocess.run([sys.executable, "-c", _TWO_DEVICE_EVALUATION], cwd=root, capture_output=True, text=True,
+                           timeout=240, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the batched evaluation on two host devices did not finish in 240 s (the geev deadlock)")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.startswith("ok ") and np.isfinite(float(p.stdout.split()[1]))

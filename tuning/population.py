@@ -143,10 +143,16 @@ def uniform_explorer(theta0: dict, poles_key: str = "poles") -> Callable:
 def batched_loss(loss: Callable, certified: Callable, devices=None) -> Callable:
     """``(thetas, data) -> (losses (P,), certified (P,), aux)``: one jitted call for ``P`` candidates.
 
-    The candidates are spread over ``devices`` (default: all; on a CPU one host device per core)
-    when ``P`` divides evenly: each device runs its share of the batched rollout, the data
-    (the scenario batch) is copied to each once. Measured here: 64 candidates took 1.09 s on two
-    host devices and 1.93 s on one.
+    The candidates are spread over ``devices`` when ``P`` divides evenly: each device runs its
+    share of the batched rollout, the data (the scenario batch) is copied to each once. The
+    default is every device, except on a CPU, where it is one device: there the objective's
+    batched eigenvalues (LAPACK ``geev``, the loop's spectral radius) split their batch over the
+    intra-op thread pool (``jax::ParallelBatchMap``) and wait for it; with two host devices on two
+    cores both pool threads ended up waiting, each inside its device's ``geev``, for work that no
+    thread was left to run, and the process hung for good (gdb backtrace, 2026-12-22: both
+    ``tf_XLAEigen`` threads in ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). It hung on
+    every try once the rollout had become faster, and earlier for gain schedules. Pass
+    ``devices`` to shard anyway (on GPUs, or CPUs, at that risk).
     """
     from ngmpc_jax import sharding
 
@@ -155,7 +161,9 @@ def batched_loss(loss: Callable, certified: Callable, devices=None) -> Callable:
         return value, certified(aux), aux
 
     run = jax.jit(jax.vmap(one, in_axes=(0, None)))
-    devs = list(jax.devices() if devices is None else devices)
+    if devices is None:
+        devices = jax.devices()[:1] if jax.default_backend() == "cpu" else jax.devices()
+    devs = list(devices)
     if len(devs) == 1:
         return run
     mesh = sharding.batch_mesh(devs)

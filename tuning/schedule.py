@@ -12,9 +12,9 @@ scales (``--schedule G``).
 :class:`tuning.problem.TuningProblem` on its distances with the same plants (same
 ``tuning.seed``), and the objective is the scenario-weighted mean of the groups' objectives,
 so with one group it is exactly the plain problem's. A candidate is certified when every
-group's set is. Evaluate a population of schedules on one device
-(``batched_loss(..., devices=jax.devices()[:1])``): sharded over two host CPU devices the
-nested vmap hung in XLA's CPU runtime (jax 0.10.2). The gain file holds one parameter set; exporting a schedule is not
+group's set is. A population of schedules is evaluated on one device on a CPU, like any
+population (:func:`tuning.population.batched_loss`: sharded over two host devices, LAPACK's
+batched eigenvalues deadlocked the intra-op thread pool). The gain file holds one parameter set; exporting a schedule is not
 supported yet (a schedule is a tuning and benchmarking study today).
 """
 
