@@ -90,8 +90,6 @@ def _batched(prob, popsize: int):
         return _CACHE["batch", id(prob), popsize]
     from tuning.population import batched_loss, flatten, unflatten
 
-    import jax
-
     # On a CPU, batched_loss evaluates on one device (sharded over two host devices, LAPACK's
     # batched eigenvalues deadlocked), as the peers' single-candidate calls do.
     run = batched_loss(prob.loss, prob.certified)
