@@ -151,7 +151,7 @@ def batched_loss(loss: Callable, certified: Callable, devices=None) -> Callable:
     cores both pool threads ended up waiting, each inside its device's ``geev``, for work that no
     thread was left to run, and the process hung for good (gdb backtrace, 2026-12-22: both
     ``tf_XLAEigen`` threads in ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). It hung on
-    every try once the rollout had become faster, and earlier for gain schedules. Pass
+    every try once the rollout had become faster (and, very likely, earlier for gain schedules). Pass
     ``devices`` to shard anyway (on GPUs, or CPUs, at that risk).
     """
     from ngmpc_jax import sharding
