@@ -231,3 +231,17 @@ def test_a_generation_on_two_host_devices_finishes():
         pytest.fail("the batched evaluation on two host devices did not finish in 240 s (the geev deadlock)")
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.startswith("ok ") and np.isfinite(float(p.stdout.split()[1]))
+
+
+def test_flatten_follows_the_reference_key_order():
+    """A theta that went through jax.tree.map (the gradient tuner's) has its dict keys sorted;
+    flattened against theta0 it is the same vector, so the hybrid's tuned objective is evaluated
+    at the tuned gains and not at a permutation of them."""
+    prob = make_problem(ng.load_config(PAPER))
+    th = prob.theta0()
+    mapped = jax.tree.map(lambda x: np.asarray(x) + 0.0, th)
+    assert list(mapped) != list(th)  # the premise: jax reorders the keys
+    np.testing.assert_array_equal(flatten(mapped, th), flatten(th))
+    round_trip = unflatten(flatten(mapped, th), th)
+    for k in th:
+        np.testing.assert_array_equal(np.asarray(round_trip[k]), np.asarray(th[k]))

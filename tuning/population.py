@@ -93,10 +93,18 @@ def _leaves(tree, path=()):
         yield path, tree
 
 
-def flatten(theta: dict) -> np.ndarray:
+def flatten(theta: dict, like: dict | None = None) -> np.ndarray:
     """A theta dict (no leading axis; dicts may nest, as a gain schedule's do) as one vector, in
-    the dicts' key order."""
-    return np.concatenate([np.atleast_1d(np.asarray(v, np.float64)).ravel() for _, v in _leaves(theta)])
+    the key order of ``like`` (default: ``theta``'s own). Pass the tree that :func:`unflatten`
+    will be given: ``jax.tree.map`` returns dicts with their keys sorted, so a theta that went
+    through it (the gradient tuner's) is in another order than ``theta0``."""
+    def at(tree, path):
+        for k in path:
+            tree = tree[k]
+        return tree
+
+    paths = [p for p, _ in _leaves(theta if like is None else like)]
+    return np.concatenate([np.atleast_1d(np.asarray(at(theta, p), np.float64)).ravel() for p in paths])
 
 
 def unflatten(X: np.ndarray, like: dict) -> dict:

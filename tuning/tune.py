@@ -106,7 +106,7 @@ def _start_and_tuned_terms(prob: TuningProblem, res, pop, fell_back: bool) -> tu
 
     theta0 = prob.theta0()
     x0 = flatten(theta0)
-    x1 = x0 if fell_back else flatten(res.theta)
+    x1 = x0 if fell_back else flatten(res.theta, theta0)  # the hybrid's theta has jax's (sorted) key order
     lam = len(pop.history) and pop.evaluations // pop.generations
     X = np.stack([x0, x1] + [x1] * (lam - 2))
     _, _, aux = pop.evaluate(unflatten(X, theta0), prob.data())
