@@ -202,8 +202,6 @@ def test_gain_schedule_is_the_weighted_mean_of_separate_problems():
 
 
 _TWO_DEVICE_EVALUATION = """
-from ngmpc_jax.hostdevices import use_host_devices
-use_host_devices(2)
 import jax, numpy as np
 import ngmpc_jax as ng
 from tuning.problem import make_problem

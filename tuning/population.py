@@ -98,13 +98,9 @@ def flatten(theta: dict, like: dict | None = None) -> np.ndarray:
     the key order of ``like`` (default: ``theta``'s own). Pass the tree that :func:`unflatten`
     will be given: ``jax.tree.map`` returns dicts with their keys sorted, so a theta that went
     through it (the gradient tuner's) is in another order than ``theta0``."""
-    def at(tree, path):
-        for k in path:
-            tree = tree[k]
-        return tree
-
-    paths = [p for p, _ in _leaves(theta if like is None else like)]
-    return np.concatenate([np.atleast_1d(np.asarray(at(theta, p), np.float64)).ravel() for p in paths])
+    leaves = dict(_leaves(theta))
+    paths = leaves if like is None else [p for p, _ in _leaves(like)]
+    return np.concatenate([np.atleast_1d(np.asarray(leaves[p], np.float64)).ravel() for p in paths])
 
 
 def unflatten(X: np.ndarray, like: dict) -> dict:
