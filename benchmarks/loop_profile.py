@@ -3,13 +3,15 @@
     python -m benchmarks.loop_profile --json
 
 Compiles one small rollout (``--batch`` scenarios, ``--steps`` samples, one device) with
-``XLA_FLAGS=--xla_dump_to`` and reads the optimised HLO of the scan's while body (the
-largest one): how many ``(B,)``-array kernels (fusions) and buffer copies it runs per
-sample, and the elementwise instructions inside those kernels (parameters, constants,
+``XLA_FLAGS=--xla_dump_to`` and reads the optimised HLO of the scan's while body (the one
+holding the most loops, then the largest): how many ``(B,)``-array kernels (fusions) and
+buffer copies it runs per sample, and the elementwise instructions inside those kernels (parameters, constants,
 broadcasts, bitcasts and tuple accesses not counted), i.e. the work per scenario-step,
 to compare with the ~80 operations of the C loop's body (``benchmarks/c_loop.py``). An
 instruction that several kernels recompute is counted once per kernel: that duplication
-is what the count is for.
+is what the count is for. ``inner_loops`` gives the same per pass of each loop inside the
+scanned body (with ``--n-constrained`` above 1: the QP's search), which runs only at the
+samples where some scenario needs it.
 """
 
 from __future__ import annotations
@@ -25,16 +27,29 @@ from pathlib import Path
 from ._common import emit
 
 
+_WHILE_BODY = re.compile(r"while\(.*?body=%?([\w.\-]+)")
+_NOT_WORK = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
+
+
 def scan_body_stats(hlo: str) -> dict:
     comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
-    bodies = [m.group(1) for m in re.finditer(r"while\(.*?body=%?([\w.\-]+)", hlo)]
-    body = max(bodies, key=lambda b: len(comps.get(b, "")))
-    skip = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
+    bodies = [m.group(1) for m in _WHILE_BODY.finditer(hlo)]
+    # the scan: the while body holding the most loops and, among those, the largest
+    body = max(bodies, key=lambda b: (len(_WHILE_BODY.findall(comps.get(b, ""))), len(comps.get(b, ""))))
+    out = _body_stats(comps, body)
+    # loops inside the scanned body (the QP's search with n_constrained > 1): work per pass, run
+    # only at the samples that need it
+    out["inner_loops"] = [{k: v for k, v in _body_stats(comps, b).items() if k != "op_counts"}
+                          for b in _WHILE_BODY.findall(comps[body])]
+    return out
+
+
+def _body_stats(comps: dict, body: str) -> dict:
     fusions, copies, ops, per_kernel = 0, 0, Counter(), []
     for line in comps[body].splitlines():
         m = re.search(r"= (\S+) fusion\(.*?calls=%?([\w.\-]+)", line)
         if m and re.match(r"\w+\[\d+\]", m.group(1)):
-            ins = [x for x in comps.get(m.group(2), "").splitlines() if "=" in x and not skip.search(x)]
+            ins = [x for x in comps.get(m.group(2), "").splitlines() if "=" in x and not _NOT_WORK.search(x)]
             fusions += 1
             per_kernel.append(len(ins))
             ops.update(o.group(1) for x in ins if (o := re.search(r"= \S+ ([a-z][\w\-]*)\(", x)))
@@ -72,7 +87,9 @@ def main(argv=None) -> int:
     out = {"benchmark": "loop_profile", "batch": args.batch, "steps": args.steps, "dtype": args.dtype,
            "n_constrained": args.n_constrained, "backend": jax.default_backend(), **stats}
     return emit(out, args.json, f"scan body: {out['kernels_per_sample']} kernels and {out['copies_per_sample']} copies "
-                f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})")
+                f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})"
+                + "".join(f"; inner loop {i + 1}: {x['kernels_per_sample']} kernels, {x['ops_per_scenario_step']} ops "
+                          "per pass" for i, x in enumerate(out["inner_loops"])))
 
 
 if __name__ == "__main__":

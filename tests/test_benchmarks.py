@@ -156,6 +156,14 @@ def test_loop_profile_smoke():
     # 278 on jax 0.10.2's CPU backend; 795 when every observer kernel recomputed it.
     if out["backend"] == "cpu":
         assert out["ops_per_scenario_step"] < 400, out["ops_per_kernel"]
+    assert out["inner_loops"] == []  # n_constrained 1: the clip, no loop inside the scan
+
+
+def test_loop_profile_reports_the_qp_search_inside_the_scan():
+    out = bench("loop_profile", "--batch", 16, "--steps", 10, "--n-constrained", 3)
+    assert out["n_constrained"] == 3 and len(out["inner_loops"]) >= 1, out["inner_loops"]
+    assert all(x["kernels_per_sample"] >= 1 and x["ops_per_scenario_step"] >= x["kernels_per_sample"]
+               for x in out["inner_loops"])
 
 
 def test_numpy_loop_benchmark_smoke():
