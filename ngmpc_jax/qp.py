@@ -46,7 +46,7 @@ from jax.scipy.linalg import solve_triangular
 from . import dual_qp, sharding
 from ._soa import dot, matvec
 
-__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "SearchState",
+__all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "CHUNK", "SearchState",
            "row_bounds", "default_iterations", "n_rows"]
 
 
@@ -357,7 +357,8 @@ def solve(qd: QPData, z_u, l, h, max_iter: int):
     return z, s
 
 
-LANES = 8  # one AVX-512 vector of float64 (closed_loop.LANES: the rollout pads its scenario axis the same way)
+LANES = 8  # one AVX-512 vector of float64 (closed_loop.LANES: the rollout pads its scenario axis to a multiple)
+CHUNK = 256  # instances per compiled call of solve_batch
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -366,18 +367,20 @@ def _solve_lanes(qd, z_u, l, h, max_iter):
 
 
 def solve_batch(qd: QPData, z_u, l, h, max_iter: int):
-    """:func:`solve` over a leading batch axis of every argument, padded to whole :data:`LANES`.
+    """:func:`solve` over a leading batch axis of every argument, in compiled chunks of :data:`CHUNK`.
 
     The answer for an instance does not depend on the batch it comes in, bit for bit: the
-    solver's products are written out so that XLA cannot reorder them by batch size, and the
-    batch is padded with copies of its last instance to a multiple of 8. Unpadded, a batch of
-    one is compiled as scalar code, in which LLVM contracts a different set of multiply-adds
-    into FMA instructions (round-off of 1e-12 relative; see docs/qp.md).
+    batch is padded with copies of its last instance to a multiple of :data:`CHUNK` and every
+    chunk runs the same compiled program. XLA's CPU fusion depends on the array sizes (at 2008
+    instances it fuses a multiply into a reduction that it leaves apart at 512), and LLVM then
+    contracts a different set of multiply-adds into FMA instructions (round-off of 1e-12
+    relative; see docs/qp.md), so one program for every batch size is what makes it hold.
     """
     B = z_u.shape[0]
-    qd, z_u, l, h = sharding.pad_batch((qd, z_u, l, h), (-B) % LANES)
-    z, s = _solve_lanes(qd, z_u, l, h, max_iter)
-    return jax.tree.map(lambda a: a[:B], (z, s))
+    args = sharding.pad_batch((qd, z_u, l, h), (-B) % CHUNK)
+    parts = [_solve_lanes(*jax.tree.map(lambda a: a[i:i + CHUNK], args), max_iter)
+             for i in range(0, B, CHUNK)]
+    return jax.tree.map(lambda *a: jnp.concatenate(a)[:B], *parts)
 
 
 def constrained_du(design, static, xs, u_prev):

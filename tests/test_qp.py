@@ -321,8 +321,8 @@ def _solve_batch(static, d, xs, u_prev, idx):
 def test_the_same_answer_at_every_batch_size():
     """Bit for bit at batch sizes 1, 8, 64 and 2005 through ``qp.solve_batch``: the solver's
     arithmetic is written out so that XLA cannot reorder it by batch size, and the batch is
-    padded to whole vector lanes, so a batch of one runs the same vector code as any other
-    (unpadded, LLVM contracts other multiply-adds into FMAs there; see docs/qp.md)."""
+    solved in padded chunks of ``qp.CHUNK`` through one compiled program (XLA's fusion depends
+    on the array sizes, and LLVM then contracts other multiply-adds into FMAs; see docs/qp.md)."""
     static = _static(3, 9, -50.0, 70.0)
     d, xs, u_prev = _hostile(np.random.default_rng(5), 2005, static)
     full, status, it = _solve_batch(static, d, xs, u_prev, np.arange(2005))
