@@ -26,8 +26,12 @@ constraints ``n_j . z <= b_j``: ``j < P`` the upper bound (``n_j = Ghat_i``,
 Starting at ``z = z_u`` with an empty active set:
 
 1. Violations ``s_j = n_j . z - b_j``; in PWM counts ``v_j = nu_i s_j``. A constraint is
-   violated if ``v_j > tau_j``, ``tau_j = TOL_FACTOR eps (nu_i sum_k |Ghat_ik z_k| + |bound_i|)``,
-   the round-off of evaluating it. If none is (outside the active set), stop: optimal.
+   violated if ``v_j > tau_j``,
+   ``tau_j = TOL_FACTOR eps (nu_i sum_k |Ghat_ik| (|z_k| + |z_u,k|) + |bound_i|)``: the round-off
+   of evaluating it, and of the steps that led from ``z_u`` to ``z`` (without the ``|z_u|`` term
+   a search that reaches a vertex through the origin, ``z ~ 1e-14``, reads the round-off left in
+   ``z`` as violations and goes on adding constraints on it: 3 to 11 iterations by the
+   implementation's rounding, where 3 suffice). If none is (outside the active set), stop: optimal.
 2. Otherwise add the most violated, ``p = argmax s_j`` (the first on ties), with
    multiplier ``u_p = 0``, and step until it is active:
    with ``Q R`` the QR factorisation of the active normals (modified Gram-Schmidt, twice,
@@ -200,7 +204,7 @@ def solve(facts: QPFacts, z_u, l, h, max_iterations: int):
         Gz = Ghat @ z
         s = sign * Gz[rows] - b
         v = nu2 * s
-        mag = np.abs(Ghat) @ np.abs(z)
+        mag = np.abs(Ghat) @ (np.abs(z) + np.abs(z_u))
         tau = TOL_FACTOR * eps * (nu2 * mag[rows] + np.where(valid, np.abs(bound), 0.0))
         if p < 0:
             cand = valid & (v > tau) & ~skip

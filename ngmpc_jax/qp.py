@@ -175,10 +175,10 @@ def _dot(a, b):
     return acc
 
 
-def _violations(qd: QPData, cons: _Cons, z):
+def _violations(qd: QPData, cons: _Cons, z, z_u):
     """Normalised violations ``s (2P,)``, in counts ``v``, and the tolerances ``tau``."""
     Gz = _mv(qd.Ghat, z)
-    mag = _mv(jnp.abs(qd.Ghat), jnp.abs(z))
+    mag = _mv(jnp.abs(qd.Ghat), jnp.abs(z) + jnp.abs(z_u))
     s = cons.sign * jnp.concatenate([Gz, Gz]) - cons.b
     eps = jnp.finfo(z.dtype).eps
     tau = dual_qp.TOL_FACTOR * eps * (cons.nu2 * jnp.concatenate([mag, mag]) + cons.absb)
@@ -262,7 +262,7 @@ def _search(qd: QPData, z_u, l, h, max_iter: int) -> SearchState:
         return s.status == 0
 
     def body(s):
-        sv, v, tau = _violations(qd, cons, s.z)
+        sv, v, tau = _violations(qd, cons, s.z, z_u)
         in_act = jnp.any(s.slots[:, None] == idx[None, :], axis=0)
         cand = cons.valid & (~in_act) & (v > tau) & (~s.skip)
         need_pick = s.p < 0
@@ -310,7 +310,7 @@ def _search(qd: QPData, z_u, l, h, max_iter: int) -> SearchState:
         stop = s._replace(status=jnp.where(none_left, 1, 2).astype(jnp.int32))
         return jax.tree.map(lambda a, b: jnp.where(none_left | cut, a, b), stop, step)
 
-    _, v0, tau0 = _violations(qd, cons, z_u)
+    _, v0, tau0 = _violations(qd, cons, z_u, z_u)
     feasible = ~jnp.any(cons.valid & (v0 > tau0))
     init = SearchState(z_u, -jnp.ones((N,), jnp.int32), jnp.zeros((N,), dt), jnp.asarray(-1, jnp.int32),
                        jnp.zeros((), dt), jnp.asarray(0, jnp.int32), jnp.where(feasible, 1, 0).astype(jnp.int32),

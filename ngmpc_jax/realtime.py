@@ -301,7 +301,7 @@ def _polish(facts, G, z_u, l, h, eta_piqp):
         sub = {"Ghat": Ghat[cand], "nu": nu[cand]}
         z, _, _, done, _ = dual_qp.solve(sub, z_u, l[cand], h[cand], dual_qp.default_iterations(P, len(z_u), False))
         Gz = Ghat @ z
-        mag = np.abs(Ghat) @ np.abs(z)
+        mag = np.abs(Ghat) @ (np.abs(z) + np.abs(z_u))
         with np.errstate(invalid="ignore"):
             v_up = nu * Gz - h
             v_lo = l - nu * Gz

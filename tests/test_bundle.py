@@ -191,21 +191,29 @@ def test_iteration_bound_is_recorded_and_covers_the_c(bundle):
         return
     assert b["value"] == max(b["test_vectors_max"], b["stress_max"]) >= 1 and b["stress_samples"] >= 1000
     mp, q = doc["mpc"], doc["mpc"]["qp"]
-    scale, _, _ = qp_bound._test_vector_instances(doc)
+    scale, tv_xs, tv_up = qp_bound._test_vector_instances(doc)
     xs, u_prev = qp_bound.stress_set(doc, scale, b["stress_samples"])
+    xs, u_prev = np.vstack([xs, tv_xs]), np.r_[u_prev, tv_up]
     Kz = np.asarray(q["Kz"])
     N, P = len(q["c"]), len(q["nu"])
     for single in (False, True):
         lib, real = _qp_lib(d, single)
-        worst = 0
-        for x, up in zip(xs, u_prev):
+        worst, differ = 0, []
+        for i, (x, up) in enumerate(zip(xs, u_prev)):
             l, h = dual_qp.row_bounds(mp["n_constrained"], float(up), mp["u_min"], mp["u_max"], mp["du_min"],
                                       mp["du_max"])
             z, it = (real * N)(), ctypes.c_int()
             rc = lib.ngmpc_qp_solve((real * N)(*(-(Kz @ x))), (real * P)(*l), (real * P)(*h), z, ctypes.byref(it))
             assert rc == 1
             worst = max(worst, it.value)
+            if not single and it.value != dual_qp.solve(q, -(Kz @ x), l, h, q["max_iterations"])[4]:
+                differ.append(i)
         assert worst <= b["value"], (single, worst, b)
+        # In double the C takes the NumPy reference's path on every instance, degenerate vertices
+        # included (u(k-1) at a limit, every amplitude row through the origin). Before the
+        # tolerance counted the round-off the steps leave in z, 97 of m5's 337 test-vector
+        # instances differed, by up to 8 iterations, and the harness went past the bound.
+        assert not differ, (len(differ), len(xs), differ[:10])
 
 
 @pytest.mark.parametrize("edit, message", [

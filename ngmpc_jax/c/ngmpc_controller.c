@@ -161,10 +161,10 @@ static int qp_solve(const ngmpc_real zu[NL], const ngmpc_real l[NP], const ngmpc
         ngmpc_real best_s = 0, gz[NP], mag[NP];
         for (i = 0; i < NP; ++i) {
             gz[i] = GHAT[i][0] * z[0];
-            mag[i] = R_FABS(GHAT[i][0]) * R_FABS(z[0]);
+            mag[i] = R_FABS(GHAT[i][0]) * (R_FABS(z[0]) + R_FABS(zu[0]));
             for (k = 1; k < NL; ++k) {
                 gz[i] = gz[i] + GHAT[i][k] * z[k];
-                mag[i] = mag[i] + R_FABS(GHAT[i][k]) * R_FABS(z[k]);
+                mag[i] = mag[i] + R_FABS(GHAT[i][k]) * (R_FABS(z[k]) + R_FABS(zu[k]));
             }
         }
         for (c = 0; c < 2 * NP; ++c) {   /* in index order: the first of equal violations wins */

@@ -110,7 +110,7 @@ while true
     Gz = Ghat * z;
     sv = sgn .* Gz(rows) - b;
     v = nu2 .* sv;
-    mag = abs(Ghat) * abs(z);
+    mag = abs(Ghat) * (abs(z) + abs(zu));
     tau = g.qp_tol_factor * eps * (nu2 .* mag(rows) + absb);
     if p == 0
         cand = valid & (v > tau) & ~skip;
