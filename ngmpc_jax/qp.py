@@ -336,7 +336,24 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
     """``(z, status)``: the polished optimum and the search's status (1 optimal, 2 cut off) as a
     float, which carries a zero tangent."""
     s = _search(qd, z_u, l, h, max_iter)
-    return _polish(qd, z_u, l, h, s.slots), s.status.astype(z_u.dtype)
+    return _polished(qd, z_u, l, h, s.slots), s.status.astype(z_u.dtype)
+
+
+def _polished(qd: QPData, z_u, l, h, slots):
+    """:func:`_polish`, run only if a constraint is active (else ``z_u``, which it would return).
+
+    A loop that runs at most once: under ``vmap`` its predicate is "any scenario has an active
+    constraint", so the projection runs only at the samples that need it (131 of 2000 in the
+    benchmark rollout) instead of at every sample. The body reads the active set through the
+    carried ``z`` (times a one XLA cannot fold), or XLA hoists the projection out of the loop.
+    """
+    def body(c):
+        _, z, sl = c
+        bits = jax.lax.bitcast_convert_type(z[0], {4: jnp.int32, 8: jnp.int64}[z.dtype.itemsize])
+        one = ((bits | 1) & 1).astype(sl.dtype)
+        return jnp.zeros((), bool), _polish(qd, z_u, l, h, sl * one), sl
+
+    return jax.lax.while_loop(lambda c: c[0], body, (jnp.any(slots >= 0), z_u, slots))[1]
 
 
 @_z.defjvp
