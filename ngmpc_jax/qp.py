@@ -331,29 +331,60 @@ def _polish(qd: QPData, z_u, l, h, slots):
     return z_u - _combine(jnp.stack([_dot(Q[i], z_u) for i in range(N)]), Q) + _combine(y, Q)
 
 
+def _feasible(qd: QPData, z_u, l, h):
+    """True if ``z_u`` violates no valid constraint beyond its tolerance: the search's first
+    test (:func:`_violations` at ``z = z_u``), row by row on scalars, so that under ``vmap``
+    it is elementwise work on ``(B,)`` arrays rather than on ``(B, 2P)`` ones."""
+    P, N = qd.Ghat.shape
+    eps = jnp.finfo(z_u.dtype).eps
+    zs = [z_u[k] for k in range(N)]
+    az = [jnp.abs(x) + jnp.abs(x) for x in zs]
+    bad = jnp.zeros((), bool)
+    for i in range(P):
+        g = qd.Ghat[i, 0] * zs[0]
+        mag = jnp.abs(qd.Ghat[i, 0]) * az[0]
+        for k in range(1, N):
+            g = g + qd.Ghat[i, k] * zs[k]
+            mag = mag + jnp.abs(qd.Ghat[i, k]) * az[k]
+        nu = qd.nu[i]
+        live = nu > 0
+        nun = jnp.where(live, nu, 1.0)
+        for bnd, upper in ((h[i], True), (l[i], False)):
+            fin = jnp.isfinite(bnd)
+            valid = live & fin
+            b0 = jnp.where(fin, bnd, 0.0)
+            b = jnp.where(valid, (b0 if upper else -b0) / nun, 0.0)
+            sv = (g if upper else -g) - b
+            tau = dual_qp.TOL_FACTOR * eps * (nu * mag + jnp.where(valid, jnp.abs(b0), 0.0))
+            bad = bad | (valid & (nu * sv > tau))
+    return ~bad
+
+
+def _carried_one(x):
+    """1 of ``x``'s dtype, computed from ``x``'s bits so that XLA cannot fold it (``_soa.computed_once``)."""
+    ib = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[x.dtype.itemsize]
+    return ((jax.lax.bitcast_convert_type(x, ib) | 1) & 1).astype(x.dtype)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
 def _z(qd: QPData, z_u, l, h, max_iter: int):
     """``(z, status)``: the polished optimum and the search's status (1 optimal, 2 cut off) as a
-    float, which carries a zero tangent."""
-    s = _search(qd, z_u, l, h, max_iter)
-    return _polished(qd, z_u, l, h, s.slots), s.status.astype(z_u.dtype)
+    float, which carries a zero tangent.
 
-
-def _polished(qd: QPData, z_u, l, h, slots):
-    """:func:`_polish`, run only if a constraint is active (else ``z_u``, which it would return).
-
-    A loop that runs at most once: under ``vmap`` its predicate is "any scenario has an active
-    constraint", so the projection runs only at the samples that need it (131 of 2000 in the
-    benchmark rollout) instead of at every sample. The body reads the active set through the
-    carried ``z`` (times a one XLA cannot fold), or XLA hoists the projection out of the loop.
+    The search and the projection run inside a loop that runs at most once, and only if
+    ``z_u`` is infeasible: under ``vmap`` its predicate is "some scenario is", so at the samples
+    where every scenario's unconstrained optimum is feasible (most) none of the search's setup
+    runs either. The body reads ``z_u`` through the carry (times a one XLA cannot fold), or XLA
+    hoists the search out of the loop and runs it at every sample.
     """
     def body(c):
-        _, z, sl = c
-        bits = jax.lax.bitcast_convert_type(z[0], {4: jnp.int32, 8: jnp.int64}[z.dtype.itemsize])
-        one = ((bits | 1) & 1).astype(sl.dtype)
-        return jnp.zeros((), bool), _polish(qd, z_u, l, h, sl * one), sl
+        zi = z_u * _carried_one(c[1][0])
+        s = _search(qd, zi, l, h, max_iter)
+        return jnp.zeros((), bool), _polish(qd, zi, l, h, s.slots), s.status.astype(z_u.dtype)
 
-    return jax.lax.while_loop(lambda c: c[0], body, (jnp.any(slots >= 0), z_u, slots))[1]
+    init = (~_feasible(qd, z_u, l, h), z_u, jnp.ones((), z_u.dtype))
+    _, z, status = jax.lax.while_loop(lambda c: c[0], body, init)
+    return z, status
 
 
 @_z.defjvp

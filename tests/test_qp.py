@@ -338,6 +338,32 @@ def test_the_same_answer_at_every_batch_size():
     assert np.array_equal(_solve_batch(static, d, xs, u_prev, perm)[0], full[perm])
 
 
+@pytest.mark.parametrize("N, m, rates", [(3, 5, False), (3, 9, True), (2, 20, True)])
+def test_the_feasibility_shortcut_is_the_searchs_first_test(N, m, rates):
+    """The loop skips the search where ``qp._feasible`` says the unconstrained optimum is
+    feasible. On hostile instances, a quarter with ``u(k-1)`` at a limit (rows through the
+    origin) and some with non-finite states, it must say so exactly where the NumPy reference
+    stops before its first iteration."""
+    static = _static(N, m, *((-40.0, 60.0) if rates else (None, None)))
+    rng = np.random.default_rng(100 * N + m)
+    d, xs, u_prev = _hostile(rng, 400, static)
+    u_prev[::4] = static.u_max
+    u_prev[1::8] = static.u_min
+    xs[3::50, 1] = np.nan
+    xs[5::50, 0] = np.inf
+    l, h = _bounds(static, u_prev)
+    z_u = -_np_mv(d.qp.Kz, xs)
+    got = np.asarray(jax.jit(jax.vmap(qp._feasible))(d.qp, jnp.asarray(z_u), jnp.asarray(l), jnp.asarray(h)))
+    want = np.empty(len(xs), bool)
+    for i in range(len(xs)):
+        facts = {k: np.asarray(getattr(d.qp, k)[i]) for k in ("Ghat", "nu")}
+        with np.errstate(invalid="ignore"):
+            _, _, _, done, it = dual_qp.solve(facts, z_u[i], l[i], h[i], 0)
+        want[i] = done and it == 0
+    assert 0.2 < want.mean() < 0.9, want.mean()   # both kinds are exercised
+    assert np.array_equal(got, want), np.nonzero(got != want)[0][:10]
+
+
 # ------------------------------------------------------------------------------------------
 # The acceptance run: 10^5 hostile instances (slow; CI runs it)
 # ------------------------------------------------------------------------------------------
