@@ -425,6 +425,10 @@ def solve_batch(qd: QPData, z_u, l, h, max_iter: int):
     relative; see docs/qp.md), so one program for every batch size is what makes it hold.
     """
     B = z_u.shape[0]
+    if B == 0:   # nothing to pad with: the shapes of one chunk's answer, cut to none
+        out = jax.eval_shape(lambda *a: _solve_lanes(*a, max_iter), *jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct((CHUNK,) + a.shape[1:], a.dtype), (qd, z_u, l, h)))
+        return jax.tree.map(lambda a: jnp.zeros((0,) + a.shape[1:], a.dtype), out)
     args = sharding.pad_batch((qd, z_u, l, h), (-B) % CHUNK)
     parts = [_solve_lanes(*jax.tree.map(lambda a: a[i:i + CHUNK], args), max_iter)
              for i in range(0, B, CHUNK)]

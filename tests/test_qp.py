@@ -336,6 +336,11 @@ def test_the_same_answer_at_every_batch_size():
     # the same instances in another order and in another batch: the same bits
     perm = np.random.default_rng(6).permutation(2005)[:123]
     assert np.array_equal(_solve_batch(static, d, xs, u_prev, perm)[0], full[perm])
+    # an empty batch: empty answers of the right shapes
+    qd0 = jax.tree.map(lambda a: np.asarray(a)[:0], d.qp)
+    P = qd0.nu.shape[1]
+    z0, s0 = qp.solve_batch(qd0, np.zeros((0, 3)), np.zeros((0, P)), np.zeros((0, P)), 10)
+    assert z0.shape == (0, 3) and s0.status.shape == (0,) and s0.slots.shape == (0, 3)
 
 
 @pytest.mark.parametrize("N, m, rates", [(3, 5, False), (3, 9, True), (2, 20, True)])
