@@ -32,16 +32,24 @@ import numpy as np
 
 from . import dual_qp
 
-__all__ = ["STRESS_SAMPLES", "METHOD_TEXT", "KEYS", "halton", "stress_set", "iteration_bound"]
+__all__ = ["STRESS_SAMPLES", "METHOD_TEXT", "LEGACY_METHOD_TEXTS", "KEYS", "halton", "stress_set", "iteration_bound"]
 
 STRESS_SAMPLES = 1000
 STRESS_PERTURBATIONS = 4       # extra solves per stress instance
 TV_PERTURBATIONS = 8           # extra solves per constrained test-vector sample
 PERTURBATION = 1e-12           # relative move of z_u in the extra solves
-METHOD_TEXT = ("largest iteration count of the dual active-set search over the test vectors' constrained samples "
+METHOD_TEXT = ("largest iteration count of the dual active-set search (violation tolerance with |z| + |z_u|) over "
+               "the test vectors' constrained samples "
                "(the C's path; each solved as is and with 8 copies of z_u moved by 1e-12 relative) and a stress set "
                "of stress_samples Halton-sequence states and u(k-1) (as is and 4 moved copies each); "
                "docs/gain-file.md. Measured, not proven: max_iterations stays the hard limit")
+# Files exported before the tolerance counted |z_u| (2026-12-22) say this; their counts were taken
+# with the earlier search, so verify reads them without recomputing (as a file without the bound).
+LEGACY_METHOD_TEXTS = frozenset({
+    "largest iteration count of the dual active-set search over the test vectors' constrained samples "
+    "(the C's path; each solved as is and with 8 copies of z_u moved by 1e-12 relative) and a stress set "
+    "of stress_samples Halton-sequence states and u(k-1) (as is and 4 moved copies each); "
+    "docs/gain-file.md. Measured, not proven: max_iterations stays the hard limit"})
 KEYS = {"value", "test_vectors_max", "stress_max", "stress_samples", "stress_cut", "method"}
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83)
 

@@ -150,6 +150,8 @@ def _check_iteration_bound(doc: dict, p: dict) -> None:
           b["stress_samples"])
     _rule(b["value"] <= p["max_iterations"], "mpc.qp.max_iterations",
           f">= mpc.qp.iteration_bound.value ({b['value']})", p["max_iterations"])
+    if b["method"] in qp_bound.LEGACY_METHOD_TEXTS:
+        return   # counted by the earlier search (docs/gain-file.md): read, not recomputed
     got = qp_bound.iteration_bound(doc, b["stress_samples"])
     for k_ in ("value", "test_vectors_max", "stress_max", "stress_cut"):
         if got[k_] != b[k_]:

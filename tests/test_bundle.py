@@ -245,6 +245,25 @@ def test_a_file_without_the_iteration_bound_is_still_read(bundle):
     check_document(json.loads(text), text)
 
 
+def test_a_file_counted_by_the_earlier_search_is_read_not_recomputed(bundle):
+    """A gain file exported before the tolerance counted ``|z_u|`` (its ``method`` says so) carries
+    the earlier search's counts (m5: 9, now 6): verify reads it as it reads a file without the
+    bound; the same counts under the current method text are refused."""
+    doc, _ = bundle
+    if doc["mpc"]["n_constrained"] == 1:
+        pytest.skip("n_constrained = 1: no search")
+    for method, ok in ((next(iter(qp_bound.LEGACY_METHOD_TEXTS)), True), (qp_bound.METHOD_TEXT, False)):
+        old = copy.deepcopy(doc)
+        b = old["mpc"]["qp"]["iteration_bound"]
+        b.update(method=method, value=b["value"] + 3, test_vectors_max=b["value"] + 3)
+        text = dumps(old)
+        if ok:
+            check_document(json.loads(text), text)
+        else:
+            with pytest.raises(GainFileError, match="iteration_bound"):
+                check_document(json.loads(text), text)
+
+
 # ----------------------------------------------------------------------------------------
 # The MATLAB/Octave controller under GNU Octave
 # ----------------------------------------------------------------------------------------
