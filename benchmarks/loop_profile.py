@@ -10,8 +10,8 @@ broadcasts, bitcasts and tuple accesses not counted), i.e. the work per scenario
 to compare with the ~80 operations of the C loop's body (``benchmarks/c_loop.py``). An
 instruction that several kernels recompute is counted once per kernel: that duplication
 is what the count is for. ``inner_loops`` gives the same per pass of each loop inside the
-scanned body (with ``--n-constrained`` above 1: the QP's search), which runs only at the
-samples where some scenario needs it.
+scanned body, at any depth (with ``--n-constrained`` above 1: the QP's run-at-most-once loop,
+depth 1, and its search, depth 2), which run only at the samples where some scenario needs them.
 """
 
 from __future__ import annotations
@@ -34,13 +34,21 @@ _NOT_WORK = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-e
 def scan_body_stats(hlo: str) -> dict:
     comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
     bodies = [m.group(1) for m in _WHILE_BODY.finditer(hlo)]
-    # the scan: the while body holding the most loops and, among those, the largest
-    body = max(bodies, key=lambda b: (len(_WHILE_BODY.findall(comps.get(b, ""))), len(comps.get(b, ""))))
+    # the scan: the while body holding the most loops, at any depth, and among those the largest
+    body = max(bodies, key=lambda b: (len(_nested(comps, b)), len(comps.get(b, ""))))
     out = _body_stats(comps, body)
-    # loops inside the scanned body (the QP's search with n_constrained > 1): work per pass, run
-    # only at the samples that need it
-    out["inner_loops"] = [{k: v for k, v in _body_stats(comps, b).items() if k != "op_counts"}
-                          for b in _WHILE_BODY.findall(comps[body])]
+    # loops inside the scanned body, at any depth (with n_constrained > 1 the QP's run-at-most-once
+    # loop and the search inside it): work per pass, run only at the samples that need it
+    out["inner_loops"] = [{"depth": depth, **{k: v for k, v in _body_stats(comps, b).items() if k != "op_counts"}}
+                          for b, depth in _nested(comps, body)]
+    return out
+
+
+def _nested(comps: dict, body: str, depth: int = 1) -> list:
+    """``(body, depth)`` of every while loop inside ``body``, outer before inner."""
+    out = []
+    for b in _WHILE_BODY.findall(comps.get(body, "")):
+        out += [(b, depth)] + _nested(comps, b, depth + 1)
     return out
 
 
@@ -88,8 +96,8 @@ def main(argv=None) -> int:
            "n_constrained": args.n_constrained, "backend": jax.default_backend(), **stats}
     return emit(out, args.json, f"scan body: {out['kernels_per_sample']} kernels and {out['copies_per_sample']} copies "
                 f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})"
-                + "".join(f"; inner loop {i + 1}: {x['kernels_per_sample']} kernels, {x['ops_per_scenario_step']} ops "
-                          "per pass" for i, x in enumerate(out["inner_loops"])))
+                + "".join(f"; inner loop {i + 1} (depth {x['depth']}): {x['kernels_per_sample']} kernels, "
+                          f"{x['ops_per_scenario_step']} ops per pass" for i, x in enumerate(out["inner_loops"])))
 
 
 if __name__ == "__main__":

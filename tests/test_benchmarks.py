@@ -161,7 +161,8 @@ def test_loop_profile_smoke():
 
 def test_loop_profile_reports_the_qp_search_inside_the_scan():
     out = bench("loop_profile", "--batch", 16, "--steps", 10, "--n-constrained", 3)
-    assert out["n_constrained"] == 3 and len(out["inner_loops"]) >= 1, out["inner_loops"]
+    # the QP's run-at-most-once loop, and its search inside it
+    assert out["n_constrained"] == 3 and [x["depth"] for x in out["inner_loops"]] == [1, 2], out["inner_loops"]
     assert all(x["kernels_per_sample"] >= 1 and x["ops_per_scenario_step"] >= x["kernels_per_sample"]
                for x in out["inner_loops"])
 
