@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["matvec", "dot", "to_tuple", "split", "computed_once"]
+__all__ = ["matvec", "dot", "to_tuple", "split", "computed_once", "unfoldable_one"]
 
 
 def dot(row, x):
@@ -59,7 +59,12 @@ def computed_once(ref, *xs) -> tuple:
     so the numbers do not change; gradients pass through unchanged (``d(x / 1) = dx``).
     Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
     """
+    return tuple(x / unfoldable_one(ref, jnp.asarray(x).dtype) for x in xs)
+
+
+def unfoldable_one(ref, dtype):
+    """1 of ``dtype`` for every bit pattern of ``ref``, computed from those bits (``(bits | 1) & 1``)
+    so that XLA cannot fold it (:func:`computed_once`; ``qp._z`` reads its loop's carry through it)."""
     ref = jnp.asarray(ref)
     ib = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[ref.dtype.itemsize]
-    one_i = (jax.lax.bitcast_convert_type(ref, ib) | 1) & 1
-    return tuple(x / one_i.astype(jnp.asarray(x).dtype) for x in xs)
+    return ((jax.lax.bitcast_convert_type(ref, ib) | 1) & 1).astype(dtype)

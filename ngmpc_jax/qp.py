@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from . import dual_qp, sharding
-from ._soa import dot, matvec
+from ._soa import dot, matvec, unfoldable_one
 
 __all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "CHUNK", "SearchState",
            "row_bounds", "default_iterations", "n_rows"]
@@ -310,8 +310,7 @@ def _search(qd: QPData, z_u, l, h, max_iter: int) -> SearchState:
         stop = s._replace(status=jnp.where(none_left, 1, 2).astype(jnp.int32))
         return jax.tree.map(lambda a, b: jnp.where(none_left | cut, a, b), stop, step)
 
-    _, v0, tau0 = _violations(qd, cons, z_u, z_u)
-    feasible = ~jnp.any(cons.valid & (v0 > tau0))
+    feasible = _feasible(qd, z_u, l, h)   # the same first test as the loop around the search (_z)
     init = SearchState(z_u, -jnp.ones((N,), jnp.int32), jnp.zeros((N,), dt), jnp.asarray(-1, jnp.int32),
                        jnp.zeros((), dt), jnp.asarray(0, jnp.int32), jnp.where(feasible, 1, 0).astype(jnp.int32),
                        jnp.zeros((2 * P,), bool))
@@ -360,12 +359,6 @@ def _feasible(qd: QPData, z_u, l, h):
     return ~bad
 
 
-def _carried_one(x):
-    """1 of ``x``'s dtype, computed from ``x``'s bits so that XLA cannot fold it (``_soa.computed_once``)."""
-    ib = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[x.dtype.itemsize]
-    return ((jax.lax.bitcast_convert_type(x, ib) | 1) & 1).astype(x.dtype)
-
-
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
 def _z(qd: QPData, z_u, l, h, max_iter: int):
     """``(z, status)``: the polished optimum and the search's status (1 optimal, 2 cut off) as a
@@ -378,7 +371,7 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
     hoists the search out of the loop and runs it at every sample.
     """
     def body(c):
-        zi = z_u * _carried_one(c[1][0])
+        zi = z_u * unfoldable_one(c[1][0], z_u.dtype)
         s = _search(qd, zi, l, h, max_iter)
         return jnp.zeros((), bool), _polish(qd, zi, l, h, s.slots), s.status.astype(z_u.dtype)
 
