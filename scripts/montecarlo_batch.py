@@ -30,6 +30,7 @@ def main(argv=None) -> int:
 
     import ngmpc_jax as ng
     from ngmpc_jax.io import atomic_dir, write_comparison, write_json
+    from ngmpc_jax.programs import free_programs_if_needed
     from tuning.montecarlo import run_montecarlo, summarise
 
     configs = sorted(Path(args.config_dir).glob("*.toml"))
@@ -39,6 +40,7 @@ def main(argv=None) -> int:
     rows, rc = [], 0
     with atomic_dir(args.out) as tmp:
         for path in configs:
+            free_programs_if_needed()   # many configs' programs would exhaust the process's mappings
             try:
                 cfg = ng.load_config(path)
             except ng.ConfigError as exc:

@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     use_host_devices()
     import ngmpc_jax as ng
     from ngmpc_jax.io import atomic_dir, write_comparison
+    from ngmpc_jax.programs import free_programs_if_needed
     from tuning.report import summary_line, write_tune_outputs
     from tuning.tune import tune
 
@@ -45,6 +46,7 @@ def main(argv=None) -> int:
     rows, rc = [], 0
     with atomic_dir(args.out) as tmp:
         for path in configs:
+            free_programs_if_needed()   # many configs' programs would exhaust the process's mappings
             try:
                 cfg = ng.load_config(path, args.overrides)
                 out = tune(cfg, progress=False)

@@ -53,3 +53,25 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.nodeid in SLOW_CASES:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's compiled programs after each test module. XLA's CPU backend maps every compiled
+    kernel's code and data into the process (about 20 mappings for a small program, hundreds for
+    the QP's), and Linux refuses more than vm.max_map_count (65530 by default) per process: CI's
+    slow pass, one process for all its modules, reached it inside the 10^5-instance QP run and
+    died with a segmentation fault in XLA's compiler (reproduced here: 65 529 mappings at the
+    crash, 2026-12-22; ngmpc_jax/programs.py). Clearing the caches unmaps them; a module that
+    needs a program again recompiles it."""
+    yield
+    jax.clear_caches()
+
+
+@pytest.fixture(autouse=True)
+def _free_compiled_programs_after_a_slow_test(request):
+    """The slow checks compile dozens of programs each (every QP shape, every exported bundle):
+    after each of them, free them (see above)."""
+    yield
+    if request.node.get_closest_marker("slow") is not None:
+        jax.clear_caches()

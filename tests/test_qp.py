@@ -21,6 +21,7 @@ from jax.test_util import check_grads
 
 import ngmpc_jax as ng
 from ngmpc_jax import codegen, dual_qp, qp
+from ngmpc_jax.programs import mappings as _mappings
 from ngmpc_jax._soa import matvec
 from ngmpc_jax.realtime import PIQP_SETTINGS, RealtimeController, simulate_plant_loop, valve_duties
 
@@ -393,6 +394,12 @@ def _reference_row(args):
     return f, "restricted"
 
 
+def _free_programs():
+    _solver.cache_clear()
+    _design_fn.cache_clear()
+    jax.clear_caches()
+
+
 @pytest.mark.slow
 def test_acceptance_1e5_hostile_instances():
     """10^5 instances: alpha in [0, 0.99], R in [1e-3, 10], m from 1 to Np = 20, scale 1 to 1e4,
@@ -400,6 +407,7 @@ def test_acceptance_1e5_hostile_instances():
     above 1e-9 (relative) against brute-force enumeration; the search never hits its limit."""
     rng = np.random.default_rng(20261215)
     total, rows, worst_v, worst_gap, max_it, kinds = 0, [], 0.0, -np.inf, 0, {"full": 0, "restricted": 0}
+    peak_maps = 0
     shapes = [(N, m, r) for N in (2, 3) for m in range(1, 21) for r in (False, True)]
     per = 100_000 // len(shapes)
     ctx = multiprocessing.get_context("spawn")
@@ -409,6 +417,8 @@ def test_acceptance_1e5_hostile_instances():
             static = _static(N, m, *du)
             d, xs, u_prev = _hostile(rng, per, static)
             eta, _, status, it, l, h = _solve(static, d, xs, u_prev)
+            peak_maps = max(peak_maps, _mappings())
+            _free_programs()   # 80 shapes' programs kept mapped would reach vm.max_map_count (conftest)
             assert np.all(status == 1), (N, m, rates)
             max_it = max(max_it, int(it.max()))
             Om, Psi, G = (np.asarray(a) for a in (d.Omega, d.Psi, d.qp.G))
@@ -424,8 +434,9 @@ def test_acceptance_1e5_hostile_instances():
             total += per
     print(f"\n{total} instances ({kinds['full']} fully enumerated, {kinds['restricted']} over piqp's near-active rows, "
           f"proven feasible): worst violation {worst_v:.3g} counts, worst relative gap {worst_gap:.3g}, "
-          f"most iterations {max_it}")
+          f"most iterations {max_it}, at most {peak_maps} memory mappings")
     assert total >= 99_000
+    assert peak_maps < 30_000, peak_maps   # far below vm.max_map_count (65530): the programs are freed
     assert not rows, f"{len(rows)} instances off: {rows[:5]}"
 
 
@@ -435,9 +446,7 @@ def test_c_on_random_hostile_instances(tmp_path):
     against the JAX solver. The instances are drawn first and solved batched per shape (a few
     compiled programs: solved one by one, the hundreds of programs compiled after the 10^5
     acceptance ended in a segmentation fault inside XLA's compiler)."""
-    jax.clear_caches()
-    _solver.cache_clear()
-    _design_fn.cache_clear()
+    _free_programs()
     rng = np.random.default_rng(77)
     drawn = []
     for _ in range(200):
