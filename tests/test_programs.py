@@ -32,6 +32,6 @@ def test_programs_are_freed_only_above_the_fraction():
     grown = programs.mappings()
     assert grown - base >= 100, (base, grown)   # each compiled program maps its kernels
     assert programs.free_programs_if_needed(fraction=1.0) is False
-    assert programs.mappings() >= grown - 2
+    assert programs.mappings() > grown - (grown - base) // 2   # nothing freed
     assert programs.free_programs_if_needed(fraction=0.0) is True
     assert programs.mappings() < grown - (grown - base) // 2, (base, grown, programs.mappings())

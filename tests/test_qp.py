@@ -200,16 +200,16 @@ def _hard(case):
     return static, d, np.asarray([case["xs"]]), np.asarray([case["u_prev"]])
 
 
-@pytest.mark.parametrize("which", ["six shapes", pytest.param("all", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("which", ["three shapes", pytest.param("all", marks=pytest.mark.slow)])
 def test_the_cases_the_primal_solver_got_wrong(which):
     """Each of these violated a bound by more than 1e-9 (up to ~1e5 counts before the clip); the
     NumPy specification of the algorithm (ngmpc_jax.dual_qp) lands on the same point. The default
-    suite takes the six shapes with the most cases (the case on record among them), CI's slow run all."""
+    suite takes the three shapes with the most cases (the case on record among them), CI's slow run all."""
     groups = {}
     for case in HARD:
         groups.setdefault((case["N"], case["m"], case["du_min"] is not None), []).append(case)
     if which != "all":
-        keep = sorted(groups, key=lambda g: (g != (3, 6, False), -len(groups[g])))[:6]
+        keep = sorted(groups, key=lambda g: (g != (3, 6, False), -len(groups[g])))[:3]
         groups = {g: groups[g] for g in keep}
     for (N, m, rates), cases in groups.items():
         shape = _shape(_static(N, m, -1.0 if rates else None, 1.0 if rates else None))
