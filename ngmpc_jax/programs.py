@@ -37,10 +37,15 @@ def free_programs_if_needed(fraction: float = 0.5) -> bool:
     """Drop every compiled JAX program (``jax.clear_caches``) if this process holds more than
     ``fraction`` of the mappings the system allows; True if it did. Programs needed again are
     recompiled."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction must be in [0, 1], got {fraction}")
     limit = map_limit()
     if limit is None or mappings() <= fraction * limit:
         return False
+    import gc
+
     import jax
 
     jax.clear_caches()
+    gc.collect()   # programs held only by garbage cycles go too
     return True

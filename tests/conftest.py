@@ -39,28 +39,20 @@ def paper_design(paper_cfg):
 
 
 # Tests that run in the slow pass only (``-m slow``). They were among the heaviest of the default
-# suite (14-56 s each, --durations on 2026-12-22), which must stay under 15 minutes on a clean
-# clone (CI's took 16 min on 2026-12-22); CI's slow pass runs them. Each leaves a lighter sibling
-# in the default suite, named beside it.
+# suite (18-56 s each, --durations on 2026-12-22), which must stay under 15 minutes on a clean
+# clone (CI's took 16 min on 2026-12-22); CI's slow pass runs them. Each leaves a sibling in the
+# default suite that covers the same code, named beside it.
 SLOW_CASES = {
     # the same test on m1 (the same code without the QP in the loop)
     "tests/test_bumpless.py::test_verify_reads_files_without_the_starts_and_refuses_half_of_them[m3_rate]",
     "tests/test_export.py::test_whitespace_only_edits_are_accepted[m3_rate]",
     "tests/test_export.py::test_signed_files[m3_rate]",
-    # m1 here; the QP path's C against the test vectors: test_bundle (m9_rate), test_safety (m3_rate)
+    # m1 here; the QP path with rate limits against an independent solver reading gains.json:
+    # test_export's test_c_matches_the_realtime_controller, test_safety (m3_rate), test_bundle (m9_rate)
     "tests/test_export.py::test_independent_implementation_reproduces_the_test_vectors[m3_rate]",
-    # test_perturbation_ranges_from_a_step_log_recover_each_experiment (the same log path, ARX)
-    "tests/test_calibrate_log.py::test_physics_plant_from_a_step_log_recovers_the_rig",
-    # test_gradients_through_the_qp_at_active_constraints, test_rollout's gradient tests
-    "tests/test_qp.py::test_rollout_gradient_with_qp_matches_finite_differences",
-    # the central-difference gradient tests of test_tuning and test_tuning_pieces
+    # forward mode: test_planted_parameters_are_recovered; reverse mode against central differences:
+    # test_objective_gradient_matches_central_differences_full_horizon, test_tuning_pieces
     "tests/test_tuning.py::test_forward_and_reverse_gradients_agree",
-    # test_compare's other compare runs
-    "tests/test_compare.py::test_retract_moves_from_anywhere_in_the_stroke",
-    # test_montecarlo_same_seed_same_summary_on_1_and_2_devices (the same Monte Carlo command)
-    "tests/test_perturbations.py::test_unstable_scenarios_are_counted",
-    # test_physics_closed_loop_matches_realtime_controller_loop, test_tuner_batch_runs_the_lugre_physics_plant
-    "tests/test_identification.py::test_reproduce_paper_on_the_physics_plant",
 }
 
 
@@ -69,6 +61,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.nodeid in SLOW_CASES:
             item.add_marker(pytest.mark.slow)
+    # An entry that names no test (a renamed test or parameter) would quietly move that test back
+    # into the default suite: refuse it when the whole of tests/ is collected.
+    whole = config.args in ([], ["tests"], ["tests/"]) and not config.getoption("keyword")
+    missing = SLOW_CASES - {item.nodeid for item in items}
+    if whole and missing:
+        raise pytest.UsageError(f"conftest.SLOW_CASES names no collected test: {sorted(missing)}")
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -204,7 +204,8 @@ def _hard(case):
 def test_the_cases_the_primal_solver_got_wrong(which):
     """Each of these violated a bound by more than 1e-9 (up to ~1e5 counts before the clip); the
     NumPy specification of the algorithm (ngmpc_jax.dual_qp) lands on the same point. The default
-    suite takes the three shapes with the most cases (the case on record among them), CI's slow run all."""
+    suite takes three shapes: that of the case on record (N 3, m 6, no rate limits) and the first
+    two, in the file's order, of those with the most cases; CI's slow run takes all."""
     groups = {}
     for case in HARD:
         groups.setdefault((case["N"], case["m"], case["du_min"] is not None), []).append(case)
