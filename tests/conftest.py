@@ -7,7 +7,7 @@ import jax
 import pytest
 
 import ngmpc_jax  # noqa: F401  (enables x64)
-from ngmpc_jax.programs import free_programs_if_needed
+from ngmpc_jax.programs import free_programs_if_needed, map_limit, mappings
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
@@ -88,5 +88,28 @@ def _free_compiled_programs_after_a_slow_test(request):
     """The slow checks compile dozens of programs each (every QP shape, every exported bundle),
     one of them tens of thousands of mappings' worth: after each of them, free them all."""
     yield
+    _PEAK_MAPPINGS[0] = max(_PEAK_MAPPINGS[0], mappings())
     if request.node.get_closest_marker("slow") is not None:
         jax.clear_caches()
+
+
+# The most memory mappings any test left this process with (sampled after each test), reported at
+# the end of the run (from each xdist worker), so that a run that comes near the limit says so.
+_PEAK_MAPPINGS = [0]
+
+
+def pytest_sessionfinish(session):
+    if hasattr(session.config, "workeroutput"):   # an xdist worker: hand the figure to the controller
+        session.config.workeroutput["peak_mappings"] = _PEAK_MAPPINGS[0]
+
+
+def pytest_testnodedown(node, error):
+    _PEAK_MAPPINGS[0] = max(_PEAK_MAPPINGS[0], getattr(node, "workeroutput", {}).get("peak_mappings", 0))
+
+
+def pytest_terminal_summary(terminalreporter):
+    limit = map_limit()
+    if _PEAK_MAPPINGS[0] and limit:
+        peak = _PEAK_MAPPINGS[0]
+        terminalreporter.write_line(f"memory mappings: at most {peak} of vm.max_map_count {limit} in one process "
+                                    f"after a test ({100 * peak / limit:.0f} %)", red=peak > 0.5 * limit)
