@@ -56,11 +56,20 @@ SLOW_CASES = {
 }
 
 
+# Modules whose module-scoped fixtures are expensive (an exported bundle, a C build, a calibration
+# log): xdist (--dist loadgroup) gives each of them whole to one worker, so that the fixture is
+# built once, not on both; every other test goes to whichever worker is free.
+GROUPED_MODULES = {"test_export.py", "test_bundle.py", "test_bumpless.py", "test_safety.py", "test_anti_hunting.py",
+                   "test_run_loop.py", "test_calibrate_log.py", "test_compare.py"}
+
+
 @pytest.hookimpl(tryfirst=True)  # before -m selects: the mark must be there when it does
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.nodeid in SLOW_CASES:
             item.add_marker(pytest.mark.slow)
+        if item.path.name in GROUPED_MODULES:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
     # An entry that names no test (a renamed test or parameter) would quietly move that test back
     # into the default suite: refuse it when the whole of tests/ is collected.
     whole = config.args in ([], ["tests"], ["tests/"]) and not config.getoption("keyword")
