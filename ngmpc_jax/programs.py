@@ -1,6 +1,6 @@
 """Compiled programs and the process's memory mappings.
 
-XLA's CPU backend maps each compiled kernel's code and data into the process: about 20
+XLA's CPU backend maps each compiled kernel's code and data into the process: about 5 to 20
 mappings for a small program, hundreds for a rollout with the QP in its loop. Linux refuses a
 process more than ``vm.max_map_count`` mappings (65530 by default), and XLA's compiler does not
 survive the refusal: the process dies with a segmentation fault in the next compilation. A

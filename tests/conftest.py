@@ -94,8 +94,9 @@ def _free_compiled_programs():
 
 @pytest.fixture(autouse=True)
 def _free_compiled_programs_after_a_slow_test(request):
-    """The slow checks compile dozens of programs each (every QP shape, every exported bundle),
-    one of them tens of thousands of mappings' worth: after each of them, free them all."""
+    """After every test, note the mapping count for the end-of-run report; after a slow one, free
+    every program: the slow checks compile dozens each (every QP shape, every exported bundle),
+    one of them tens of thousands of mappings' worth."""
     yield
     _PEAK_MAPPINGS[0] = max(_PEAK_MAPPINGS[0], mappings())
     if request.node.get_closest_marker("slow") is not None:

@@ -21,8 +21,8 @@ from jax.test_util import check_grads
 
 import ngmpc_jax as ng
 from ngmpc_jax import codegen, dual_qp, qp
-from ngmpc_jax.programs import mappings as _mappings
 from ngmpc_jax._soa import matvec
+from ngmpc_jax.programs import mappings as _mappings
 from ngmpc_jax.realtime import PIQP_SETTINGS, RealtimeController, simulate_plant_loop, valve_duties
 
 from . import reference
@@ -419,7 +419,7 @@ def test_acceptance_1e5_hostile_instances():
             d, xs, u_prev = _hostile(rng, per, static)
             eta, _, status, it, l, h = _solve(static, d, xs, u_prev)
             peak_maps = max(peak_maps, _mappings())
-            _free_programs()   # 80 shapes' programs kept mapped would reach vm.max_map_count (conftest)
+            _free_programs()   # 80 shapes' programs kept mapped would reach vm.max_map_count (ngmpc_jax/programs.py)
             assert np.all(status == 1), (N, m, rates)
             max_it = max(max_it, int(it.max()))
             Om, Psi, G = (np.asarray(a) for a in (d.Omega, d.Psi, d.qp.G))
