@@ -90,8 +90,9 @@ def _batched(prob, popsize: int):
         return _CACHE["batch", id(prob), popsize]
     from tuning.population import batched_loss, flatten, unflatten
 
-    # On a CPU, batched_loss evaluates on one device (sharded over two host devices, LAPACK's
-    # batched eigenvalues deadlocked), as the peers' single-candidate calls do.
+    # A generation is sharded over every device (on this 2-core CPU, two host devices: both
+    # cores), which is the population's premise; a peer's single-candidate call runs on the
+    # default device, as a user's script would.
     run = batched_loss(prob.loss, prob.certified)
     th = prob.theta0()
     t = time.perf_counter()

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from . import _x64  # noqa: F401  (float64 on)
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,9 +40,49 @@ def closed_loop_matrix(plant, design, g=1.0):
                                         design.K_obs, g, xp=jnp)
 
 
+@jax.custom_batching.sequential_vmap
+def _eig_one(M):
+    """``eig`` of ONE matrix; under ``vmap`` a loop of single-matrix calls (``lax.map``)."""
+    return jnp.linalg.eig(M)
+
+
+def _eig(M):
+    """``eig`` of ``(..., n, n)``, one matrix per LAPACK call, whatever ``vmap`` sits above.
+
+    A batched ``geev`` (``jnp.linalg.eig`` of a stack, or of one matrix under ``vmap``) splits
+    its batch over XLA's intra-op thread pool and blocks until the pool has run it
+    (``jax::ParallelBatchMap``). When every pool thread is itself such a caller, as with a
+    batched evaluation sharded over two host devices on a 2-core CPU, no thread is left to run
+    the work and the process hangs for good (gdb, 2026-12-22: both ``tf_XLAEigen`` threads in
+    ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). Single-matrix calls run inline."""
+    n = M.shape[-1]
+    flat = jnp.reshape(M, (-1, n, n))
+    w, V = jax.vmap(_eig_one)(flat)
+    return jnp.reshape(w, M.shape[:-1]), jnp.reshape(V, M.shape)
+
+
+@jax.custom_jvp
 def spectral_radius(M):
-    """``max |eig(M)|``."""
-    return jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
+    """``max |eig(M)|`` over the last two axes (``(..., n, n) -> (...)``); see :func:`_eig` for
+    why the eigenvalues come one matrix at a time. Differentiable (the rule below)."""
+    w, _ = _eig(M)
+    return jnp.max(jnp.abs(w), axis=-1)
+
+
+@spectral_radius.defjvp
+def _spectral_radius_jvp(primals, tangents):
+    # d lambda_i = (V^-1 dM V)_ii for a simple eigenvalue; d|lambda| = Re(conj(lambda) d lambda) / |lambda|.
+    (M,), (dM,) = primals, tangents
+    w, V = _eig(M)
+    a = jnp.abs(w)
+    i = jnp.argmax(a, axis=-1)
+    vr = jnp.take_along_axis(V, i[..., None, None], axis=-1)[..., 0]                  # (..., n)
+    vl = jnp.take_along_axis(jnp.linalg.inv(V), i[..., None, None], axis=-2)[..., 0, :]  # row i of V^-1
+    lam = jnp.take_along_axis(w, i[..., None], axis=-1)[..., 0]
+    dlam = jnp.einsum("...i,...ij,...j->...", vl, dM.astype(V.dtype), vr)
+    r = jnp.abs(lam)
+    dr = jnp.real(jnp.conj(lam) * dlam) / jnp.where(r > 0, r, 1.0)
+    return r.astype(M.dtype), dr.astype(M.dtype)
 
 
 def knl_stability_bound(plant, design, *, tol: float = 1e-3, g_max: float = 1e4) -> float:

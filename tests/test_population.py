@@ -209,14 +209,18 @@ from tuning.population import batched_loss, flatten, unflatten
 assert len(jax.devices()) == 2
 prob = make_problem(ng.load_config("configs/paper.toml", ["experiment.distances_mm=[40.0, 80.0, 120.0, 160.0]"]))
 th = prob.theta0()
-f = np.asarray(batched_loss(prob.loss, prob.certified)(unflatten(np.tile(flatten(th), (24, 1)), th), prob.data())[0])
-print("ok", float(f[0]))
+X = unflatten(np.tile(flatten(th), (24, 1)) + 0.05 * np.random.default_rng(0).standard_normal((24, 8)), th)
+two = np.asarray(batched_loss(prob.loss, prob.certified)(X, prob.data())[0])
+one = np.asarray(batched_loss(prob.loss, prob.certified, devices=jax.devices()[:1])(X, prob.data())[0])
+print("ok", float(np.max(np.abs(two - one))), float(np.ptp(two)))
 """
 
 
-def test_a_generation_on_two_host_devices_finishes():
-    """Sharded over two host CPU devices, the batched evaluation deadlocked on every try (both
-    intra-op threads waiting inside LAPACK geev's ParallelBatchMap): on a CPU it runs on one."""
+def test_a_generation_on_two_host_devices_finishes_and_equals_one_device():
+    """Sharded over two host CPU devices (the default), the batched evaluation once deadlocked on
+    every try: both intra-op threads waited inside a batched LAPACK geev (ParallelBatchMap) for
+    work no thread was left to run. With the eigenvalues one matrix per call it finishes, and
+    gives one device's numbers exactly."""
     import subprocess
     import sys
 
@@ -228,7 +232,46 @@ def test_a_generation_on_two_host_devices_finishes():
     except subprocess.TimeoutExpired:
         pytest.fail("the batched evaluation on two host devices did not finish in 240 s (the geev deadlock)")
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.startswith("ok ") and np.isfinite(float(p.stdout.split()[1]))
+    word, diff, spread = p.stdout.split()
+    assert word == "ok" and float(diff) == 0.0 and float(spread) > 1e-6   # distinct candidates, identical numbers
+
+
+def test_spectral_radius_matches_numpy_and_central_differences():
+    """The one-matrix-per-call spectral radius against NumPy's eigenvalues (stacked, under vmap),
+    and its derivative (the custom rule) against central differences."""
+    from ngmpc_jax.stability import spectral_radius
+
+    rng = np.random.default_rng(3)
+    M = 0.45 * rng.standard_normal((3, 4, 7, 7))
+    ref = np.max(np.abs(np.linalg.eigvals(M)), axis=-1)
+    np.testing.assert_allclose(np.asarray(spectral_radius(M)), ref, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.vmap(spectral_radius))(M)), ref, rtol=1e-13)
+    w = np.linalg.eigvals(M)
+    dominant = np.take_along_axis(w, np.abs(w).argmax(-1)[..., None], -1)[..., 0]
+    assert np.any(np.abs(dominant.imag) > 1e-3) and np.any(np.abs(dominant.imag) < 1e-12)  # complex pairs and real
+    D = rng.standard_normal(M.shape)
+    h = 1e-6
+    fd = (np.max(np.abs(np.linalg.eigvals(M + h * D)), -1) - np.max(np.abs(np.linalg.eigvals(M - h * D)), -1)) / (2 * h)
+    _, jv = jax.jvp(spectral_radius, (jnp.asarray(M),), (jnp.asarray(D),))
+    np.testing.assert_allclose(np.asarray(jv), fd, rtol=1e-6, atol=1e-8)
+    g = jax.grad(lambda m: jnp.sum(spectral_radius(m) ** 2))(jnp.asarray(M))
+    np.testing.assert_allclose(float(jnp.sum(g * D)), float(np.sum(2 * ref * fd)), rtol=1e-6)
+
+
+def test_a_generation_calls_lapack_one_matrix_at_a_time(paper_cfg):
+    """No batched geev in a generation's program (the deadlock's precondition): every eig in the
+    jaxpr of the vmapped objective takes one (n, n) matrix."""
+    import re
+
+    prob = make_problem(paper_cfg)
+    th = prob.theta0()
+    X = unflatten(np.tile(flatten(th), (6, 1)), th)
+    jaxpr = str(jax.make_jaxpr(jax.vmap(lambda t: prob.loss(t, prob.data())[0]))(X))
+    calls = [line for line in jaxpr.splitlines() if "= eig[" in line]
+    assert calls, "the objective computes no eigenvalues: the test no longer guards anything"
+    for line in calls:
+        out = line.split("=")[0].split()
+        assert all(re.fullmatch(r"\w+:c128\[\d+(,\d+)?\]", o) for o in out), line
 
 
 def test_flatten_follows_the_reference_key_order():

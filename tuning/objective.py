@@ -53,6 +53,7 @@ import numpy as np
 
 from ngmpc_jax.config import TuningConfig, TuningWeights, nominal, view
 from ngmpc_jax.nonlinear_gain import k_nl_max
+from ngmpc_jax.stability import spectral_radius
 
 __all__ = ["LossWeights", "ObjectiveSettings", "Terms", "scenario_loss", "aggregate", "noise_gain",
            "stability_radii", "stability_penalty", "robust_radius", "AGGREGATIONS"]
@@ -122,7 +123,7 @@ def stability_radii(design, params, knl_margin: float):
     obs = jnp.max(jnp.abs(params.poles))
 
     def rho(g):
-        return jnp.maximum(jnp.max(jnp.abs(jnp.linalg.eigvals(_regulator(design, g)))), obs)
+        return jnp.maximum(spectral_radius(_regulator(design, g)), obs)
 
     return rho(jnp.asarray(1.0, design.A.dtype)), rho((1.0 + knl_margin) * k_nl_max(params.k, params.e_max))
 
@@ -136,7 +137,7 @@ def robust_radius(design, linear: dict, max_delay: int):
     def rho(Ap, Bp, Cp, gain, delay):
         M = delayed_loop_matrix(Ap, Bp, Cp, design.A, design.B, design.C, design.K_mpc, design.K_obs, gain, delay,
                                 max_delay, xp=jnp)
-        return jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
+        return spectral_radius(M)
 
     return jnp.max(jax.vmap(rho)(linear["Ap"], linear["Bp"], linear["Cp"], linear["gain"], linear["delay"]))
 

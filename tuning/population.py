@@ -144,19 +144,27 @@ def uniform_explorer(theta0: dict, poles_key: str = "poles") -> Callable:
     return draw
 
 
-def batched_loss(loss: Callable, certified: Callable, devices=None) -> Callable:
+CHUNK = 4   # candidates per vectorised piece of a generation (module of batched_loss)
+
+
+def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int = CHUNK) -> Callable:
     """``(thetas, data) -> (losses (P,), certified (P,), aux)``: one jitted call for ``P`` candidates.
 
-    The candidates are spread over ``devices`` when ``P`` divides evenly: each device runs its
-    share of the batched rollout, the data (the scenario batch) is copied to each once. The
-    default is every device, except on a CPU, where it is one device: there the objective's
-    batched eigenvalues (LAPACK ``geev``, the loop's spectral radius) split their batch over the
-    intra-op thread pool (``jax::ParallelBatchMap``) and wait for it; with two host devices on two
-    cores both pool threads ended up waiting, each inside its device's ``geev``, for work that no
-    thread was left to run, and the process hung for good (gdb backtrace, 2026-12-22: both
-    ``tf_XLAEigen`` threads in ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). It hung on
-    every try once the rollout had become faster (and, very likely, earlier for gain schedules). Pass
-    ``devices`` to shard anyway (on GPUs, or CPUs, at that risk).
+    The candidates are spread over ``devices`` (default: every device): each device runs its
+    share, the data (the scenario batch) is copied to each once. On this project's 2-core CPU
+    with two host devices a generation of 24 takes half the time it takes on one.
+
+    The same numbers on any number of devices: XLA's CPU code gives a candidate's objective
+    bits that depend on how many candidates one vectorised call holds (24 at once against 12 at
+    once differed by 1.9e-12, paper.toml). So every device evaluates its share as a loop
+    (``lax.map``) over pieces of ``chunk`` candidates, ``vmap`` inside each, and a generation is
+    padded with copies of its last candidate to a whole number of pieces per device (cut off
+    afterwards): the pieces, and so the numbers, do not depend on the device count.
+
+    The objective's eigenvalues come one matrix per LAPACK call
+    (:func:`ngmpc_jax.stability.spectral_radius`): a batched ``geev`` inside two host devices'
+    programs deadlocked the intra-op thread pool, which is why this once ran on one device on a
+    CPU.
     """
     from ngmpc_jax import sharding
 
@@ -164,24 +172,36 @@ def batched_loss(loss: Callable, certified: Callable, devices=None) -> Callable:
         value, aux = loss(theta, data)
         return value, certified(aux), aux
 
-    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
-    if devices is None:
-        devices = jax.devices()[:1] if jax.default_backend() == "cpu" else jax.devices()
-    devs = list(devices)
-    if len(devs) == 1:
-        return run
+    piece = jax.vmap(one, in_axes=(0, None))
+
+    def local(thetas, data):   # this device's candidates, a multiple of chunk
+        pieces = jax.tree.map(lambda a: a.reshape((a.shape[0] // chunk, chunk) + a.shape[1:]), thetas)
+        out = jax.lax.map(lambda t: piece(t, data), pieces)
+        return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
+
+    devs = list(jax.devices() if devices is None else devices)
     mesh = sharding.batch_mesh(devs)
+    if len(devs) == 1:
+        run = jax.jit(local)
+    else:
+        spec = jax.sharding.PartitionSpec("batch")
+        run = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec, jax.sharding.PartitionSpec()), out_specs=spec,
+                                    check_vma=False))
     placed = {}
 
     def call(thetas, data):
         P = int(np.shape(jax.tree.leaves(thetas)[0])[0])
-        if P % len(devs):
-            return run(thetas, data)
-        key = id(data)
-        if key not in placed:   # the batch, replicated once per data object
-            placed.clear()
-            placed[key] = sharding.replicate(data, mesh)
-        return run(sharding.shard_batch(thetas, mesh), placed[key])
+        per = -(-P // len(devs))
+        per = -(-per // chunk) * chunk
+        thetas = sharding.pad_batch(thetas, per * len(devs) - P)
+        if len(devs) > 1:
+            key = id(data)
+            if key not in placed:   # the batch, replicated once per data object
+                placed.clear()
+                placed[key] = sharding.replicate(data, mesh)
+            thetas, data = sharding.shard_batch(thetas, mesh), placed[key]
+        out = run(thetas, data)
+        return jax.tree.map(lambda a: a[:P], out)
 
     return call
 

@@ -12,9 +12,8 @@ scales (``--schedule G``).
 :class:`tuning.problem.TuningProblem` on its distances with the same plants (same
 ``tuning.seed``), and the objective is the scenario-weighted mean of the groups' objectives,
 so with one group it is exactly the plain problem's. A candidate is certified when every
-group's set is. A population of schedules is evaluated on one device on a CPU, like any
-population (:func:`tuning.population.batched_loss`: sharded over two host devices, LAPACK's
-batched eigenvalues deadlocked the intra-op thread pool). The gain file holds one parameter set; exporting a schedule is not
+group's set is. A population of schedules is evaluated like any population, sharded over the
+devices (:func:`tuning.population.batched_loss`). The gain file holds one parameter set; exporting a schedule is not
 supported yet (a schedule is a tuning and benchmarking study today).
 """
 
