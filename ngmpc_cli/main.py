@@ -365,9 +365,6 @@ def _run(args) -> int:
         from .run_loop import run
 
         return run(args)
-    from ngmpc_jax.hostdevices import use_host_devices
-
-    use_host_devices()
     from ngmpc_jax.config import ConfigError, load_config, plant_warnings
     from ngmpc_jax.distributed import SettingError
     from ngmpc_jax.io import OutputError, reserve

@@ -196,3 +196,22 @@ def test_simulate_engine_realtime_same_json_shape(capsys):
     d2 = json.loads(out2)
     assert set(d["results"][0]) == set(d2["results"][0])
     assert d["results"][0]["settling_time_s"] == pytest.approx(d2["results"][0]["settling_time_s"], abs=1e-9)
+
+
+@pytest.mark.parametrize("flags, expected", [("", None), ("--xla_force_host_platform_device_count=1", 1)])
+def test_the_cli_runs_one_host_device_per_core(flags, expected):
+    """Sharded work (Monte Carlo, a population's generation) uses every core only if the CLI asks
+    XLA for one host device per core before JAX is imported; an explicit XLA_FLAGS count wins.
+    (From 377f3a3 the request came after the parser had imported JAX, and did nothing.)"""
+    import os
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if flags:
+        env["XLA_FLAGS"] = flags
+    code = "import ngmpc_cli.main, jax, os; print(len(jax.devices()), os.cpu_count())"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    n, cores = map(int, p.stdout.split())
+    assert n == (cores if expected is None else expected)
