@@ -144,8 +144,9 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     ``u(-1) = 0`` (bumpless: :func:`ngmpc_jax.controller.controller_init`). A reference below
     its start is a retract move; the metrics are of the move ``r - start`` in its own direction.
 
-    ``devices`` (default: all of ``jax.devices()``) share the scenario axis; the numbers do
-    not depend on how many there are. In a multi-process run (:mod:`ngmpc_jax.distributed`)
+    ``devices`` (default: all of ``jax.devices()``, or the default device alone for a batch
+    under :data:`MIN_SHARD` scenarios a device in a one-process run) share the scenario axis;
+    the numbers do not depend on how many there are. In a multi-process run (:mod:`ngmpc_jax.distributed`)
     every process calls this with the same arguments and gets the whole result, gathered from
     every process's devices (arrays on its own first device, safe to convert to NumPy).
 
@@ -175,7 +176,8 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         raise ValueError("perturbation_static is required with perturbation")
     run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     n_dev = len(jax.devices()) if devices is None else len(devices)
-    local = n_dev == 1 or _is_tracer(distances_mm, params)
+    small = devices is None and B < MIN_SHARD * n_dev and jax.process_count() == 1
+    local = n_dev == 1 or small or _is_tracer(distances_mm, params)
     n_pad = padding(B, 1 if local else n_dev)
     batched = {"distances": distances_mm, "start": start_mm, "perturbation": perturbation}
     shared = {"design_plant": design_plant}
@@ -196,6 +198,12 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         flat = lambda t: jax.tree.map(lambda x: x.reshape(-1), t)  # noqa: E731
         out = out._replace(metrics=flat(out.metrics), smooth=flat(out.smooth))
     return out
+
+
+MIN_SHARD = 64
+"""Scenarios a device below which a default rollout stays on one device: sharding three step
+responses over two host devices made ``ngmpc simulate`` 1.3 s slower (6.05 s against 4.79 s,
+2026-12-23), for no gain."""
 
 
 def padding(B: int, n_dev: int = 1) -> int:
