@@ -23,13 +23,15 @@ from __future__ import annotations
 
 from . import _x64  # noqa: F401  (float64 on)
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import design_np
 
-__all__ = ["closed_loop_matrix", "spectral_radius", "knl_stability_bound", "tf_numerator", "controller_tf",
+__all__ = ["closed_loop_matrix", "spectral_radius", "one_matrix_per_call", "knl_stability_bound", "tf_numerator", "controller_tf",
            "closed_loop_charpoly", "jury_stable", "perturbed_loop_stable"]
 
 
@@ -46,15 +48,35 @@ def _eig_one(M):
     return jnp.linalg.eig(M)
 
 
-def _eig(M):
-    """``eig`` of ``(..., n, n)``, one matrix per LAPACK call, whatever ``vmap`` sits above.
+_ONE_AT_A_TIME = [False]
 
-    A batched ``geev`` (``jnp.linalg.eig`` of a stack, or of one matrix under ``vmap``) splits
-    its batch over XLA's intra-op thread pool and blocks until the pool has run it
-    (``jax::ParallelBatchMap``). When every pool thread is itself such a caller, as with a
-    batched evaluation sharded over two host devices on a 2-core CPU, no thread is left to run
+
+@contextlib.contextmanager
+def one_matrix_per_call():
+    """While a program is traced inside this, :func:`spectral_radius` calls LAPACK one matrix at
+    a time, whatever ``vmap`` sits above.
+
+    A batched ``geev`` splits its batch over XLA's intra-op thread pool and blocks until the pool
+    has run it (``jax::ParallelBatchMap``). When every pool thread is itself such a caller, as in
+    a batched evaluation sharded over two host devices on a 2-core CPU, no thread is left to run
     the work and the process hangs for good (gdb, 2026-12-22: both ``tf_XLAEigen`` threads in
-    ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). Single-matrix calls run inline."""
+    ``BlockingCounter::Wait`` under ``lapack_dgeev_ffi``). Single-matrix calls run inline.
+    Outside it the batched call is kept: on one device it is the faster (1365 matrices of
+    10 x 10: 25 ms batched, 70 ms one at a time, this project's 2-core VM).
+    :func:`tuning.population.batched_loss` traces its sharded program inside this.
+    """
+    old = _ONE_AT_A_TIME[0]
+    _ONE_AT_A_TIME[0] = True
+    try:
+        yield
+    finally:
+        _ONE_AT_A_TIME[0] = old
+
+
+def _eig(M):
+    """``eig`` of ``(..., n, n)``: batched, or one matrix per call inside :func:`one_matrix_per_call`."""
+    if not _ONE_AT_A_TIME[0]:
+        return jnp.linalg.eig(M)
     n = M.shape[-1]
     flat = jnp.reshape(M, (-1, n, n))
     w, V = jax.vmap(_eig_one)(flat)
@@ -63,8 +85,8 @@ def _eig(M):
 
 @jax.custom_jvp
 def spectral_radius(M):
-    """``max |eig(M)|`` over the last two axes (``(..., n, n) -> (...)``); see :func:`_eig` for
-    why the eigenvalues come one matrix at a time. Differentiable (the rule below)."""
+    """``max |eig(M)|`` over the last two axes (``(..., n, n) -> (...)``); differentiable (the
+    rule below). See :func:`one_matrix_per_call` for sharded programs on a CPU."""
     w, _ = _eig(M)
     return jnp.max(jnp.abs(w), axis=-1)
 

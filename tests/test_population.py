@@ -1,6 +1,7 @@
 """The population and hybrid tuners, the robust-stability term and the generalisation check:
 against known optima, per-candidate evaluations, the Jury test and hand-computed ranges."""
 
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -239,34 +240,42 @@ def test_a_generation_on_two_host_devices_finishes_and_equals_one_device():
 def test_spectral_radius_matches_numpy_and_central_differences():
     """The one-matrix-per-call spectral radius against NumPy's eigenvalues (stacked, under vmap),
     and its derivative (the custom rule) against central differences."""
-    from ngmpc_jax.stability import spectral_radius
+    from ngmpc_jax.stability import one_matrix_per_call, spectral_radius
 
     rng = np.random.default_rng(3)
     M = 0.45 * rng.standard_normal((3, 4, 7, 7))
     ref = np.max(np.abs(np.linalg.eigvals(M)), axis=-1)
     np.testing.assert_allclose(np.asarray(spectral_radius(M)), ref, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.vmap(spectral_radius))(M)), ref, rtol=1e-13)
+    with one_matrix_per_call():
+        np.testing.assert_allclose(np.asarray(jax.jit(spectral_radius)(M)), ref, rtol=1e-13)
+        np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(jax.vmap(spectral_radius)))(M)), ref, rtol=1e-13)
     w = np.linalg.eigvals(M)
     dominant = np.take_along_axis(w, np.abs(w).argmax(-1)[..., None], -1)[..., 0]
     assert np.any(np.abs(dominant.imag) > 1e-3) and np.any(np.abs(dominant.imag) < 1e-12)  # complex pairs and real
     D = rng.standard_normal(M.shape)
     h = 1e-6
     fd = (np.max(np.abs(np.linalg.eigvals(M + h * D)), -1) - np.max(np.abs(np.linalg.eigvals(M - h * D)), -1)) / (2 * h)
-    _, jv = jax.jvp(spectral_radius, (jnp.asarray(M),), (jnp.asarray(D),))
-    np.testing.assert_allclose(np.asarray(jv), fd, rtol=1e-6, atol=1e-8)
-    g = jax.grad(lambda m: jnp.sum(spectral_radius(m) ** 2))(jnp.asarray(M))
-    np.testing.assert_allclose(float(jnp.sum(g * D)), float(np.sum(2 * ref * fd)), rtol=1e-6)
+    for sequential in (False, True):
+        with one_matrix_per_call() if sequential else contextlib.nullcontext():
+            _, jv = jax.jvp(spectral_radius, (jnp.asarray(M),), (jnp.asarray(D),))
+            g = jax.grad(lambda m: jnp.sum(spectral_radius(m) ** 2))(jnp.asarray(M))
+        np.testing.assert_allclose(np.asarray(jv), fd, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(float(jnp.sum(g * D)), float(np.sum(2 * ref * fd)), rtol=1e-6)
 
 
 def test_a_generation_calls_lapack_one_matrix_at_a_time(paper_cfg):
-    """No batched geev in a generation's program (the deadlock's precondition): every eig in the
-    jaxpr of the vmapped objective takes one (n, n) matrix."""
+    """No batched geev in a generation's program traced as a sharded batched_loss traces it
+    (the deadlock's precondition): every eig in the jaxpr of the vmapped objective takes one
+    (n, n) matrix."""
     import re
+
+    from ngmpc_jax.stability import one_matrix_per_call
 
     prob = make_problem(paper_cfg)
     th = prob.theta0()
     X = unflatten(np.tile(flatten(th), (6, 1)), th)
-    jaxpr = str(jax.make_jaxpr(jax.vmap(lambda t: prob.loss(t, prob.data())[0]))(X))
+    with one_matrix_per_call():
+        jaxpr = str(jax.make_jaxpr(jax.vmap(lambda t: prob.loss(t, prob.data())[0]))(X))
     calls = [line for line in jaxpr.splitlines() if "= eig[" in line]
     assert calls, "the objective computes no eigenvalues: the test no longer guards anything"
     for line in calls:

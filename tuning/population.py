@@ -161,12 +161,13 @@ def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int =
     padded with copies of its last candidate to a whole number of pieces per device (cut off
     afterwards): the pieces, and so the numbers, do not depend on the device count.
 
-    The objective's eigenvalues come one matrix per LAPACK call
-    (:func:`ngmpc_jax.stability.spectral_radius`): a batched ``geev`` inside two host devices'
-    programs deadlocked the intra-op thread pool, which is why this once ran on one device on a
-    CPU.
+    On several CPU devices the program is traced inside
+    :func:`ngmpc_jax.stability.one_matrix_per_call`, so the objective's eigenvalues come one
+    matrix per LAPACK call: a batched ``geev`` inside two host devices' programs deadlocked the
+    intra-op thread pool, which is why this once ran on one device on a CPU.
     """
     from ngmpc_jax import sharding
+    from ngmpc_jax.stability import one_matrix_per_call
 
     def one(theta, data):
         value, aux = loss(theta, data)
@@ -200,7 +201,11 @@ def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int =
                 placed.clear()
                 placed[key] = sharding.replicate(data, mesh)
             thetas, data = sharding.shard_batch(thetas, mesh), placed[key]
-        out = run(thetas, data)
+        if len(devs) > 1 and any(d.platform == "cpu" for d in devs):
+            with one_matrix_per_call():   # traced on the first call: the deadlock-free eigenvalues
+                out = run(thetas, data)
+        else:
+            out = run(thetas, data)
         return jax.tree.map(lambda a: a[:P], out)
 
     return call
