@@ -98,28 +98,38 @@ def _free_compiled_programs_after_a_slow_test(request):
     every program: the slow checks compile dozens each (every QP shape, every exported bundle),
     one of them tens of thousands of mappings' worth."""
     yield
-    _PEAK_MAPPINGS[0] = max(_PEAK_MAPPINGS[0], mappings())
+    count = mappings()
+    if count > _PEAK_MAPPINGS[0]:
+        _PEAK_MAPPINGS[:] = [count, request.node.nodeid]
+    log = os.environ.get("NGMPC_MAPPINGS_LOG")
+    if log:   # every test's count, for finding the one that maps the most
+        with open(log, "a") as f:
+            f.write(f"{count}\t{request.node.nodeid}\n")
     if request.node.get_closest_marker("slow") is not None:
         jax.clear_caches()
 
 
 # The most memory mappings any test left this process with (sampled after each test), reported at
-# the end of the run (from each xdist worker), so that a run that comes near the limit says so.
-_PEAK_MAPPINGS = [0]
+# the end of the run (from each xdist worker), with the test after which it was taken, so that a run
+# that comes near the limit says so and names the test. NGMPC_MAPPINGS_LOG=FILE appends every
+# test's count to FILE.
+_PEAK_MAPPINGS = [0, ""]
 
 
 def pytest_sessionfinish(session):
     if hasattr(session.config, "workeroutput"):   # an xdist worker: hand the figure to the controller
-        session.config.workeroutput["peak_mappings"] = _PEAK_MAPPINGS[0]
+        session.config.workeroutput["peak_mappings"] = list(_PEAK_MAPPINGS)
 
 
 def pytest_testnodedown(node, error):
-    _PEAK_MAPPINGS[0] = max(_PEAK_MAPPINGS[0], getattr(node, "workeroutput", {}).get("peak_mappings", 0))
+    count, nodeid = getattr(node, "workeroutput", {}).get("peak_mappings", [0, ""])
+    if count > _PEAK_MAPPINGS[0]:
+        _PEAK_MAPPINGS[:] = [count, nodeid]
 
 
 def pytest_terminal_summary(terminalreporter):
     limit = map_limit()
     if _PEAK_MAPPINGS[0] and limit:
-        peak = _PEAK_MAPPINGS[0]
+        peak, nodeid = _PEAK_MAPPINGS
         terminalreporter.write_line(f"memory mappings: at most {peak} of vm.max_map_count {limit} in one process "
-                                    f"after a test ({100 * peak / limit:.0f} %)", red=peak > 0.5 * limit)
+                                    f"({100 * peak / limit:.0f} %), after {nodeid}", red=peak > 0.5 * limit)

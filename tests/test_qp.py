@@ -7,6 +7,7 @@ import ctypes
 import functools
 import json
 import multiprocessing
+import os
 import subprocess
 import sys
 
@@ -458,6 +459,7 @@ def test_c_on_random_hostile_instances(tmp_path):
     groups = {}
     for j, (static, alpha, R, xs, u_prev) in enumerate(drawn):
         groups.setdefault(_shape(static), []).append(j)
+    peak_maps, leaked = 0, []
     for idx in groups.values():
         d = _designs(drawn[idx[0]][0], [drawn[j][1] for j in idx], [drawn[j][2] for j in idx])
         xs = np.array([drawn[j][3] for j in idx])
@@ -476,6 +478,14 @@ def test_c_on_random_hostile_instances(tmp_path):
             cqp.close()
             assert st_c == 1 and status[i] == 1
             np.testing.assert_allclose(zc, z[i], rtol=0, atol=1e-9 * (1 + np.abs(z[i]).max()), err_msg=str(j))
+        peak_maps = max(peak_maps, _mappings())
+        _free_programs()   # every shape's programs kept: 56 000 mappings by the last (ngmpc_jax/programs.py)
+    if os.path.exists("/proc/self/maps"):   # every C build was unloaded again
+        with open("/proc/self/maps") as f:
+            leaked = [line for line in f if str(tmp_path) in line]
+    print(f"\n{len(drawn)} instances in {len(groups)} shapes: at most {peak_maps} memory mappings")
+    assert not leaked, leaked[:3]
+    assert peak_maps < 30_000, peak_maps   # far below vm.max_map_count (65530): the programs are freed
 
 
 # ------------------------------------------------------------------------------------------
