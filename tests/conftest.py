@@ -99,8 +99,7 @@ def _free_compiled_programs_after_a_slow_test(request):
     one of them tens of thousands of mappings' worth."""
     yield
     count = mappings()
-    if count > _PEAK_MAPPINGS[0]:
-        _PEAK_MAPPINGS[:] = [count, request.node.nodeid]
+    _note_peak(count, request.node.nodeid)
     log = os.environ.get("NGMPC_MAPPINGS_LOG")
     if log:   # every test's count, for finding the one that maps the most
         with open(log, "a") as f:
@@ -116,15 +115,18 @@ def _free_compiled_programs_after_a_slow_test(request):
 _PEAK_MAPPINGS = [0, ""]
 
 
+def _note_peak(count: int, nodeid: str) -> None:
+    if count > _PEAK_MAPPINGS[0]:
+        _PEAK_MAPPINGS[:] = [count, nodeid]
+
+
 def pytest_sessionfinish(session):
     if hasattr(session.config, "workeroutput"):   # an xdist worker: hand the figure to the controller
         session.config.workeroutput["peak_mappings"] = list(_PEAK_MAPPINGS)
 
 
 def pytest_testnodedown(node, error):
-    count, nodeid = getattr(node, "workeroutput", {}).get("peak_mappings", [0, ""])
-    if count > _PEAK_MAPPINGS[0]:
-        _PEAK_MAPPINGS[:] = [count, nodeid]
+    _note_peak(*getattr(node, "workeroutput", {}).get("peak_mappings", [0, ""]))
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -459,7 +459,7 @@ def test_c_on_random_hostile_instances(tmp_path):
     groups = {}
     for j, (static, alpha, R, xs, u_prev) in enumerate(drawn):
         groups.setdefault(_shape(static), []).append(j)
-    peak_maps, leaked = 0, []
+    peak_maps = 0
     for idx in groups.values():
         d = _designs(drawn[idx[0]][0], [drawn[j][1] for j in idx], [drawn[j][2] for j in idx])
         xs = np.array([drawn[j][3] for j in idx])
@@ -480,6 +480,7 @@ def test_c_on_random_hostile_instances(tmp_path):
             np.testing.assert_allclose(zc, z[i], rtol=0, atol=1e-9 * (1 + np.abs(z[i]).max()), err_msg=str(j))
         peak_maps = max(peak_maps, _mappings())
         _free_programs()   # every shape's programs kept: 56 000 mappings by the last (ngmpc_jax/programs.py)
+    leaked = []
     if os.path.exists("/proc/self/maps"):   # every C build was unloaded again
         with open("/proc/self/maps") as f:
             leaked = [line for line in f if str(tmp_path) in line]
