@@ -211,7 +211,7 @@ def run_tpe(prob, rec: Recorder, seed: int) -> None:
 def run_ours(prob, cfg, rec: Recorder, method: str, seed: int) -> None:
     import dataclasses
 
-    from tuning.population import population_search, uniform_explorer
+    from tuning.population import population_blocks, population_search, uniform_explorer
     from tuning.tune import HYBRID_POPULATION_SHARE, optimiser_settings, restart_starts
     from tuning.tuner import optimise
 
@@ -235,13 +235,14 @@ def run_ours(prob, cfg, rec: Recorder, method: str, seed: int) -> None:
     pop = population_search(prob.loss, prob.certified, theta0, data, popsize=t.population, generations=10**6,
                             sigma0=t.sigma0, seed=seed, budget_s=share, keep=s.restarts,
                             explore=uniform_explorer(theta0), explore_generations=t.explore_generations,
-                            evaluate=_batched(prob, t.population), on_generation=lambda h: rec.add(h["best_loss"], math.isfinite(h["best_loss"]), n=t.population))
+                            restarts=t.population_restarts, growth=t.population_growth,
+                            blocks=population_blocks(prob, t),
+                            evaluate=_batched(prob, t.population), on_generation=lambda h: rec.add(h["best_loss"], math.isfinite(h["best_loss"]), n=h["lam"]))
     if method == "population" or rec.left() <= 0:
         return
-    from tuning.population import unflatten
+    from tuning.population import flatten, unflatten
 
-    seeds = [x for _, x in pop.top] or [None]
-    seeds = [x if x is not None else np.concatenate([np.ravel(v) for v in theta0.values()]) for x in seeds]
+    seeds = [x for _, x in pop.top] or [flatten(theta0)]
     while len(seeds) < s.restarts:
         seeds.append(seeds[len(seeds) % len(pop.top or [0])] + 1e-3 * np.random.default_rng(len(seeds)).standard_normal(seeds[0].size))
     s = dataclasses.replace(s, steps=10**6, patience=10**6)

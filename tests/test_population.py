@@ -13,7 +13,8 @@ import pytest
 
 import ngmpc_jax as ng
 from tuning.generalisation import OOD_FACTOR, widen
-from tuning.population import CMAES, batched_loss, flatten, population_search, uniform_explorer, unflatten
+from tuning.population import (CMAES, Blocks, batched_loss, converged, flatten, population_search, uniform_explorer,
+                               unflatten)
 from tuning.problem import make_problem
 
 from .conftest import PAPER
@@ -295,3 +296,221 @@ def test_flatten_follows_the_reference_key_order():
     round_trip = unflatten(flatten(mapped, th), th)
     for k in th:
         np.testing.assert_array_equal(np.asarray(round_trip[k]), np.asarray(th[k]))
+
+
+def _numpy_evaluator(f_of_X, calls=None, blocks_of_X=None):
+    """A batched evaluator (``population_search``'s ``evaluate``) over a plain NumPy function of
+    the flat candidates ``X (P, n)``; ``calls`` collects each call's number of candidates."""
+    def run(thetas, _data):
+        X = np.asarray(thetas["x"], np.float64)
+        if calls is not None:
+            calls.append(len(X))
+        f = f_of_X(X)
+        aux = None if blocks_of_X is None else blocks_of_X(X)
+        return f, np.isfinite(f), aux
+    return run
+
+
+def _rastrigin(X):
+    return 10.0 * X.shape[-1] + np.sum(X**2 - 10.0 * np.cos(2 * np.pi * X), axis=-1)
+
+
+def test_restarts_leave_a_local_minimum_and_keep_the_compiled_shape():
+    """Rastrigin in 4-D (global minimum 0 at the origin, a local minimum at every integer
+    point): one CMA-ES run from (3, 3, 3, 3) with a small population stops in a local minimum;
+    IPOP restarts (population doubled each time, evaluated in pieces of the first population)
+    reach the global one. The evaluator is only ever called with the first population's size."""
+    theta0 = {"x": np.full(4, 3.0)}
+    ends = {}
+    for restarts in (0, 6):
+        calls = []
+        res = population_search(None, None, theta0, None, popsize=8, generations=3000, sigma0=1.0, seed=2,
+                                evaluate=_numpy_evaluator(_rastrigin, calls), restarts=restarts)
+        ends[restarts] = res
+        assert set(calls) == {8}
+        assert res.loss == pytest.approx(float(_rastrigin(flatten(res.theta)[None])[0]), abs=1e-12)
+        assert res.evaluations == sum(calls)
+    assert ends[0].restarts == 0 and ends[0].loss > 0.9          # a local minimum: f >= 0.99 at one unit off
+    assert ends[6].restarts >= 1 and ends[6].loss < 1e-8
+    assert np.max(np.abs(flatten(ends[6].theta))) < 1e-4
+    lams = {}
+    for h in ends[6].history:
+        lams[h["run"]] = max(lams.get(h["run"], 0), h["lam"])
+    assert all(lams[r] == 8 * 2**r for r in lams)
+
+
+def test_converged_reads_the_stall_window():
+    es = CMAES(np.zeros(8), 1.0, 24)
+    w = es.window
+    assert w == 10 + math.ceil(30 * 8 / 24)
+    assert not converged(es, [1.0] * w)                       # not yet a whole window
+    assert converged(es, [1.0] * (w + 1))                     # flat over the window
+    assert not converged(es, list(np.linspace(2.0, 1.0, w + 1)))
+    es.sigma = 1e-12
+    assert converged(es, [2.0])                                # steps below 1e-8
+
+
+def test_block_search_solves_a_separable_objective_faster_and_measures_its_best():
+    """A schedule-like objective: 4 blocks of 4 numbers, f = sum_g w_g f_g(x_g), each f_g an
+    ill-conditioned quadratic (condition 1e4) with its own optimum c_g (known). One search per
+    block reaches f < 1e-10 in fewer generations than one search over all 16; the best it
+    returns is a point it evaluated (its loss is f at that point, computed here), and it is c."""
+    rng = np.random.default_rng(5)
+    G, m = 4, 4
+    c = rng.uniform(-2, 2, (G, m))
+    s = 10.0 ** (4.0 * np.arange(m) / (m - 1))
+    w = np.array([0.1, 0.2, 0.3, 0.4])
+
+    def parts(X):
+        Xb = X.reshape(len(X), G, m)
+        return np.sum(s * (Xb - c) ** 2, axis=-1)            # (P, G)
+
+    f = lambda X: parts(X) @ w                                 # noqa: E731
+    blocks = Blocks((m,) * G, tuple(w), lambda aux: (aux, np.ones_like(aux, bool)))
+    theta0 = {"x": np.zeros(G * m)}
+    first = {}
+    for name, bl in (("one", None), ("blocks", blocks)):
+        res = population_search(None, None, theta0, None, popsize=12, generations=2000, sigma0=1.0, seed=0,
+                                evaluate=_numpy_evaluator(f, blocks_of_X=parts), blocks=bl)
+        first[name] = next(h["generation"] for h in res.history if h["best_loss"] < 1e-10)
+        assert res.loss == pytest.approx(float(f(flatten(res.theta)[None])[0]), rel=1e-12, abs=1e-300)
+        assert np.max(np.abs(flatten(res.theta) - c.ravel())) < 1e-4
+    assert first["blocks"] < 0.7 * first["one"], first
+
+
+def test_a_schedule_gives_its_groups_as_blocks():
+    """ScheduledProblem.blocks: per-group losses whose weighted sum is the objective, and
+    per-group certificates whose conjunction is the certificate (from the same evaluation)."""
+    from tuning.schedule import make_schedule
+
+    cfg = _cfg(*SHORT, "experiment.distances_mm=[40.0, 80.0, 120.0, 160.0]")
+    prob = make_schedule(cfg, 2)
+    bl = prob.blocks()
+    th = prob.theta0()
+    assert bl.sizes == (flatten(th[prob.names[0]]).size,) * 2 and sum(bl.sizes) == flatten(th).size
+    X = flatten(th)[None] + 0.3 * np.random.default_rng(1).standard_normal((4, flatten(th).size))
+    f, ok, aux = batched_loss(prob.loss, prob.certified)(unflatten(X, th), prob.data())
+    F, OK = bl.values(aux)
+    assert F.shape == (4, 2) and OK.shape == (4, 2)
+    np.testing.assert_allclose(F @ np.asarray(bl.weights), np.asarray(f), rtol=1e-12)
+    assert np.array_equal(OK.all(axis=1), np.asarray(ok, bool))
+
+
+def test_each_block_restarts_on_its_own():
+    """Four blocks of 2-D Rastrigin (global minimum 0 at the origin), every block started at
+    (3, 3): without restarts a block stays in a local minimum; with each block restarting on
+    its own (same population, new seeds), every block reaches the global minimum, and the
+    search's best is the measured combination of the blocks' bests."""
+    G = 4
+
+    def parts(X):
+        return np.stack([_rastrigin(X[:, 2 * b:2 * b + 2]) for b in range(G)], axis=1)
+
+    f = lambda X: parts(X).mean(axis=1)                        # noqa: E731
+    blocks = Blocks((2,) * G, (0.25,) * G, lambda aux: (aux, np.ones_like(aux, bool)))
+    theta0 = {"x": np.full(2 * G, 3.0)}
+    ends = {}
+    for restarts in (0, 20):
+        calls = []
+        ends[restarts] = res = population_search(None, None, theta0, None, popsize=12, generations=3000, sigma0=2.0,
+                                                 seed=4, evaluate=_numpy_evaluator(f, calls, parts), blocks=blocks,
+                                                 restarts=restarts)
+        assert set(calls) == {12}
+        assert res.loss == pytest.approx(float(f(flatten(res.theta)[None])[0]), abs=1e-12)
+    assert ends[0].restarts == 0 and ends[0].loss > 0.2         # blocks in local minima (>= 0.99 each, / 4)
+    assert ends[20].restarts >= 1 and ends[20].loss < 1e-8
+    assert np.max(np.abs(flatten(ends[20].theta))) < 1e-4
+
+
+class _Clock:
+    """A stand-in for ``time`` in tuning.population: each evaluator call advances it 1 s."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        return self.now
+
+
+def test_a_large_generation_is_cut_at_the_budget(monkeypatch):
+    """Out of time inside a restart's generation of 8 pieces: what was evaluated is kept and
+    counted, nothing else (evaluations = the evaluator's candidates, history consistent)."""
+    import tuning.population as tp
+
+    clock = _Clock()
+    monkeypatch.setattr(tp, "time", clock)
+    calls = []
+    sphere = _numpy_evaluator(lambda X: np.sum(X**2, axis=-1), calls)
+
+    def run(thetas, data):
+        clock.now += 1.0
+        return sphere(thetas, data)
+
+    flat = lambda X: np.full(len(X), 1.0)   # noqa: E731  (flat: converged at once, so it restarts)
+    res = population_search(None, None, {"x": np.ones(3)}, None, popsize=4, generations=10**6, sigma0=1.0, seed=0,
+                            evaluate=lambda t, d: (flat(t["x"]), *run(t, d)[1:]), restarts=5, budget_s=38.5)
+    assert res.evaluations == sum(calls) == res.history[-1]["evals"]
+    assert [h["evals"] for h in res.history] == list(np.cumsum([h["lam"] for h in res.history]))
+    # the first run converges after its window (34 generations of one piece, 34 s), the restart's
+    # generations are 2 pieces (2 s): 36, 38 s, then the first piece of the next passes 38.5 s
+    first = [h for h in res.history if h["run"] == 0]
+    assert len(first) == 10 + math.ceil(30 * 3 / 4) + 1 and res.restarts == 1
+    assert clock.now == 39.0
+    assert res.history[-1]["lam"] == 4 and res.history[-2]["lam"] == 8   # the last generation was cut
+    # the evaluation budget: generations * popsize, a restart's generation counting as several
+    calls.clear()
+    res = population_search(None, None, {"x": np.ones(3)}, None, popsize=4, generations=60, sigma0=1.0, seed=0,
+                            evaluate=lambda t, d: (flat(t["x"]), *sphere(t, d)[1:]), restarts=5)
+    assert res.evaluations == sum(calls) == 60 * 4 and res.restarts == 1
+
+
+def test_restarts_and_blocks_are_deterministic_for_a_seed():
+    G = 3
+
+    def parts(X):
+        return np.stack([_rastrigin(X[:, 2 * b:2 * b + 2]) for b in range(G)], axis=1)
+
+    blocks = Blocks((2,) * G, (1 / 3,) * G, lambda aux: (aux, np.ones_like(aux, bool)))
+    f = lambda X: parts(X).mean(axis=1)               # noqa: E731
+    out = []
+    for _ in range(2):
+        for bl in (None, blocks):
+            res = population_search(None, None, {"x": np.full(2 * G, 2.0)}, None, popsize=8, generations=300,
+                                    sigma0=1.5, seed=9, evaluate=_numpy_evaluator(f, blocks_of_X=parts), blocks=bl,
+                                    restarts=4)
+            out.append([(h["evals"], h["best_loss"], h["gen_best_loss"]) for h in res.history])
+    assert out[0] == out[2] and out[1] == out[3]
+
+
+def test_a_block_counts_only_where_it_is_certified():
+    """Block 1 is certified only where x_1[0] <= 0.5, its optimum at 1: the search's best must
+    keep block 1 certified (at the boundary, where its value is 0.25 s_0) while the other
+    blocks reach their optima; a search that ignored a block's certificate would return 0."""
+    G, m = 3, 2
+    c = np.ones((G, m))
+    s = np.array([1.0, 10.0])
+
+    def parts(X):
+        return np.sum(s * (X.reshape(len(X), G, m) - c) ** 2, axis=-1)
+
+    def values(X):
+        ok = np.ones((len(X), G), bool)
+        ok[:, 1] = X[:, m] <= 0.5
+        return parts(X), ok
+
+    def run(thetas, _data):
+        X = np.asarray(thetas["x"], np.float64)
+        F, OK = values(X)
+        return F.mean(axis=1), OK.all(axis=1), X
+
+    blocks = Blocks((m,) * G, (1 / 3,) * G, values)
+    res = population_search(None, None, {"x": np.zeros(G * m)}, None, popsize=12, generations=400, sigma0=0.5,
+                            seed=1, evaluate=run, blocks=blocks, restarts=3)
+    x = flatten(res.theta)
+    assert x[m] <= 0.5
+    assert res.loss == pytest.approx(float(parts(x[None]).mean()), rel=1e-12)
+    # the searches are told the values, not the certificates (as in the tuner, whose objective
+    # penalises what is not certified): block 1's search goes to its uncertified optimum, and
+    # its best certified sample lies near the boundary, never past the constrained optimum
+    assert 0.25 * s[0] / G <= res.loss < 0.5 * s[0] / G
+    np.testing.assert_allclose(x.reshape(G, m)[[0, 2]], c[[0, 2]], atol=1e-3)

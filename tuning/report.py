@@ -157,9 +157,18 @@ def _method_line(out: TuneOutcome) -> str:
     if t.get("method", "gradient") == "gradient":
         return (f"Method `gradient`: {grad}; the best certified iterate came from restart {res.restart} at step "
                 f"{res.step}.")
-    popl = (f"population search: CMA-ES, {pop.generations} generations of {pop.evaluations // max(pop.generations, 1)} "
-            f"candidates, each generation one batched rollout ({pop.evaluations} evaluations in {pop.wall_s:.1f} s, "
-            f"best certified objective {pop.loss:.6g})")
+    lam0 = pop.history[0]["lam"] if pop.history else 0
+    if pop.blocks:
+        runs = (f", one search per distance group ({pop.blocks}, sampled together), {pop.restarts} restart(s) of a "
+                f"group's search after it converged")
+    elif pop.restarts:
+        runs = (f", {pop.restarts} IPOP restart(s) after convergence (up to {max(h['lam'] for h in pop.history)} "
+                f"candidates, evaluated in pieces of {lam0})")
+    else:
+        runs = ""
+    popl = (f"population search: CMA-ES, {pop.generations} generations of {lam0} candidates{runs}, each piece one "
+            f"batched rollout ({pop.evaluations} evaluations in {pop.wall_s:.1f} s, best certified objective "
+            f"{pop.loss:.6g})")
     if t["method"] == "population":
         return f"Method `population`: {popl}."
     won = "the population's best (the refinement did not improve on it)" if res.restart < 0 else (

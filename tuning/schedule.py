@@ -68,6 +68,16 @@ class ScheduledProblem:
     def params(self, theta) -> dict:
         return {n: p.params(theta[n]) for n, p in zip(self.names, self.parts)}
 
+    def blocks(self):
+        """The objective's separable structure (:class:`tuning.population.Blocks`): each group's
+        loss and certificate depend on that group's parameter set only."""
+        from .population import Blocks, flatten
+
+        def values(terms):   # (P, G) losses and certificates
+            return np.asarray(terms.loss, np.float64), np.asarray(self.parts[0].certified(terms), bool)
+
+        return Blocks(tuple(flatten(p.theta0()).size for p in self.parts), self.weights, values)
+
 
 def make_schedule(cfg: Config, groups: int, **kw) -> ScheduledProblem:
     """The schedule of ``groups`` distance groups over ``cfg.experiment.distances_mm``

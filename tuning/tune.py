@@ -107,7 +107,7 @@ def _start_and_tuned_terms(prob: TuningProblem, res, pop, fell_back: bool) -> tu
     theta0 = prob.theta0()
     x0 = flatten(theta0)
     x1 = x0 if fell_back else flatten(res.theta, theta0)  # the hybrid's theta has jax's (sorted) key order
-    lam = len(pop.history) and pop.evaluations // pop.generations
+    lam = pop.history[0]["lam"] if pop.history else 0   # the compiled shape (restarts evaluate in pieces of it)
     X = np.stack([x0, x1] + [x1] * (lam - 2))
     _, _, aux = pop.evaluate(unflatten(X, theta0), prob.data())
     row = lambda i: {k: float(np.asarray(v)[i]) for k, v in aux._asdict().items()}  # noqa: E731
@@ -142,7 +142,7 @@ def run_tuner(prob: TuningProblem, cfg: Config, *, progress: bool = False, budge
     gradient tuner from its ``restarts`` best distinct certified candidates. ``budget_s``
     bounds the population phase's wall time (the benchmark's equal-time comparison).
     """
-    from .population import batched_loss, flatten, population_search, uniform_explorer, unflatten
+    from .population import batched_loss, flatten, population_blocks, population_search, uniform_explorer, unflatten
 
     t = cfg.tuning
     s = optimiser_settings(cfg)
@@ -159,6 +159,8 @@ def run_tuner(prob: TuningProblem, cfg: Config, *, progress: bool = False, budge
     pop = population_search(prob.loss, prob.certified, theta0, data, popsize=t.population, generations=t.generations,
                             sigma0=t.sigma0, seed=t.seed, budget_s=pop_budget, keep=s.restarts, progress=progress,
                             explore=uniform_explorer(theta0), explore_generations=t.explore_generations,
+                            restarts=t.population_restarts, growth=t.population_growth,
+                            blocks=population_blocks(prob, t),
                             evaluate=evaluate)
     if t.method == "population":
         return _population_as_result(pop, theta0), pop

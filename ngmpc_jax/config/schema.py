@@ -347,11 +347,22 @@ class TuningConfig:
                         "won benchmarks/tuners.py (docs/performance.md)"))
     population: int = field(default=24, metadata=meta("[4, 4096]", "", "candidates per generation (population and "
                                                       "hybrid)"))
-    generations: int = field(default=40, metadata=meta("[1, 100000]", "", "generations of the population search"))
+    generations: int = field(default=40, metadata=meta("[1, 100000]", "", "budget of the population search, in "
+                                                       "generations of `population` candidates (a restart's larger "
+                                                       "generation counts as several)"))
     sigma0: float = field(default=1.0, metadata=meta("> 0", "", "initial step size of the population search, in "
                                                      "theta units"))
     explore_generations: int = field(default=2, metadata=meta("[0, 100000]", "", "first generations drawn over the "
                                                               "whole search space (then CMA-ES from the best)"))
+    population_restarts: int = field(default=9, metadata=meta("[0, 30]", "", "restarts of the population search "
+                                                              "once a CMA-ES run has converged (IPOP; with "
+                                                              "population_blocks, of each group's search)"))
+    population_growth: int = field(default=2, metadata=meta("[1, 8]", "", "factor of the population at each "
+                                                            "restart, up to 4096 (not with population_blocks: the "
+                                                            "groups share each generation)"))
+    population_blocks: bool = field(default=True, metadata=meta(doc="with a gain schedule, one search per "
+                                    "distance group (the schedule's objective is a sum over the groups), sampled "
+                                    "together: each generation is still one batched rollout"))
     optimizer: str = field(default="adam", metadata=meta(("adam", "sgd"), "", "optimiser"))
     learning_rate: float = field(default=0.15, metadata=meta("> 0", "", "learning rate"))
     schedule: str = field(default="cosine", metadata=meta(("constant", "cosine", "exponential"), "",
