@@ -349,7 +349,8 @@ def _plot(path, curves, title) -> None:
         grid = np.linspace(0, max(t for c in by_seed.values() for t, _ in c["curve"] or [(1, 0)]), 400)
         vals = np.array([[best_at(c["curve"], t) for t in grid] for c in by_seed.values()])
         med = np.median(vals, axis=0)
-        ax.plot(grid, med - floor + 1e-6, label=m, lw=2.0 if m in ("hybrid", "population", "gradient") else 1.2)
+        ax.plot(grid, med - floor + 1e-6, label=m,
+                lw=2.0 if m.split(" ")[0] in ("hybrid", "population", "gradient") else 1.2)
     ax.set_yscale("log")
     ax.set_xlabel("wall time [s] (each evaluator compiled beforehand)")
     ax.set_ylabel(f"best certified objective - {floor:.6g}")
