@@ -378,6 +378,7 @@ def test_block_search_solves_a_separable_objective_faster_and_measures_its_best(
     assert first["blocks"] < 0.7 * first["one"], first
 
 
+@pytest.mark.slow  # heavy (the default suite stays under 15 min); .ci/run runs it
 def test_a_schedule_gives_its_groups_as_blocks():
     """ScheduledProblem.blocks: per-group losses whose weighted sum is the objective, and
     per-group certificates whose conjunction is the certificate (from the same evaluation)."""
@@ -396,6 +397,7 @@ def test_a_schedule_gives_its_groups_as_blocks():
     assert np.array_equal(OK.all(axis=1), np.asarray(ok, bool))
 
 
+@pytest.mark.slow  # heavy (the default suite stays under 15 min); .ci/run runs it
 def test_each_block_restarts_on_its_own():
     """Four blocks of 2-D Rastrigin (global minimum 0 at the origin), every block started at
     (3, 3): without restarts a block stays in a local minimum; with each block restarting on

@@ -166,7 +166,8 @@ def _method_line(out: TuneOutcome) -> str:
                 f"candidates, evaluated in pieces of {lam0})")
     else:
         runs = ""
-    popl = (f"population search: CMA-ES, {pop.generations} generations of {lam0} candidates{runs}, each piece one "
+    each = f"piece of {lam0}" if pop.restarts else "generation"
+    popl = (f"population search: CMA-ES, {pop.generations} generations of {lam0} candidates{runs}, each {each} one "
             f"batched rollout ({pop.evaluations} evaluations in {pop.wall_s:.1f} s, best certified objective "
             f"{pop.loss:.6g})")
     if t["method"] == "population":
