@@ -290,12 +290,6 @@ class BlockCMAES:
         for b, (es, i, j) in enumerate(zip(self.parts, self.cuts[:-1], self.cuts[1:])):
             es.tell(X[:, i:j], F[:, b])
 
-    def stuck(self) -> bool:
-        return all(es.stuck() for es in self.parts)
-
-    @property
-    def window(self) -> int:
-        return max(es.window for es in self.parts)
 
 
 def population_search(loss: Callable, certified: Callable, theta0: dict, data, *, popsize: int, generations: int,
@@ -422,19 +416,14 @@ def population_search(loss: Callable, certified: Callable, theta0: dict, data, *
             elif over or evals >= max_evals:
                 pass   # the last generation: a restart now would never run
             elif not exploring and blocks is None:
-                finite = f[np.isfinite(f)]
-                run_best.append(min(run_best[-1] if run_best else math.inf,
-                                    float(finite.min()) if finite.size else math.inf))
+                _extend_best(run_best, f)
                 if runs < restarts and converged(es, run_best):
                     runs += 1
                     es = make(x_start, min(lam0 * growth**runs, max_lam), seed + 7919 * runs)
                     run_best = []
             elif not exploring:   # each block restarts on its own (same population: the blocks share a batch)
                 for b in range(len(es.parts)):
-                    fb = F[int(injected):, b]   # this run's samples (not the injected combination)
-                    fb = fb[np.isfinite(fb)]
-                    part_run[b].append(min(part_run[b][-1] if part_run[b] else math.inf,
-                                           float(fb.min()) if fb.size else math.inf))
+                    _extend_best(part_run[b], F[int(injected):, b])   # this run's samples, not the injected one
                     if part_restarts[b] < restarts and converged(es.parts[b], part_run[b]):
                         part_restarts[b] += 1
                         es.parts[b] = CMAES(x_start[cuts[b]:cuts[b + 1]], sigma0, lam0,
@@ -463,9 +452,16 @@ def population_blocks(prob, tuning) -> Blocks | None:
     return blocks if len(blocks.sizes) > 1 else None   # one group: the plain search
 
 
-def converged(es, run_best: list, tol: float = 1e-6) -> bool:
-    """Whether a CMA-ES run (:class:`CMAES` or :class:`BlockCMAES`) has stopped making progress
-    (Hansen's tutorial, B.3, adapted).
+def _extend_best(history: list, values) -> None:
+    """Append the run's best finite value so far, given this generation's ``values``."""
+    finite = np.asarray(values, np.float64)
+    finite = finite[np.isfinite(finite)]
+    history.append(min(history[-1] if history else math.inf, float(finite.min()) if finite.size else math.inf))
+
+
+def converged(es: CMAES, run_best: list, tol: float = 1e-6) -> bool:
+    """Whether a CMA-ES run has stopped making progress (Hansen's tutorial, B.3, adapted); with
+    blocks, each block's run is judged on its own.
 
     ``run_best`` is the run's best value so far, one entry per generation. Converged when over
     the last ``es.window`` generations (``10 + ceil(30 n / lambda)``) it improved by less than
