@@ -85,6 +85,7 @@ def test_a_sixth_controller_runs_everywhere_the_registry_reaches(pd_registered, 
     assert rc == 0 and '"controller": "pd"' in capsys.readouterr().out
 
 
+@pytest.mark.slow  # 18 s, a fresh process; NG-CMPC's own device-count test (test_rollout) stays in the default suite
 def test_baselines_shard_like_ng_cmpc_bit_for_bit():
     """PI and PFC-O on perturbed plants over 2 host devices equal 1 device, bit for bit (a fresh
     process: the device count is fixed when JAX starts)."""

@@ -143,9 +143,13 @@ def _check(static, d, xs, u_prev, eta, status, l, h, idx=None):
     return bad
 
 
-# Shapes of the default suite: enumeration stays cheap (C(P, N) 2^N below about 10^4).
-SHAPES = [(3, 7, None), (3, 20, None), (3, 8, (-40.0, 60.0)), (2, 20, (-25.0, 90.0)), (4, 6, None), (5, 7, None),
-          (3, 1, None), (2, 2, (-10.0, 10.0))]
+# Shapes where enumeration stays cheap (C(P, N) 2^N below about 10^4). Four run in the default suite
+# (rate limits, m = 1 and 2, the paper's N = 3); the longer horizons and N = 4, 5 (12-19 s each) in the
+# slow pass, to keep the default suite under 15 minutes on a clean clone.
+_slow = pytest.mark.slow
+SHAPES = [(3, 7, None), pytest.param(3, 20, None, marks=_slow), (3, 8, (-40.0, 60.0)),
+          pytest.param(2, 20, (-25.0, 90.0), marks=_slow), pytest.param(4, 6, None, marks=_slow),
+          pytest.param(5, 7, None, marks=_slow), (3, 1, None), (2, 2, (-10.0, 10.0))]
 
 
 @pytest.mark.parametrize("N,m,rates", SHAPES)
@@ -321,7 +325,8 @@ def _solve_batch(static, d, xs, u_prev, idx):
     return _np_mv(qd.T, z), np.asarray(s.status), np.asarray(s.it)
 
 
-def test_the_same_answer_at_every_batch_size():
+@pytest.mark.parametrize("stride", [40, pytest.param(5, marks=pytest.mark.slow)])
+def test_the_same_answer_at_every_batch_size(stride):
     """Bit for bit at batch sizes 1, 8, 64 and 2005 through ``qp.solve_batch``: the solver's
     arithmetic is written out so that XLA cannot reorder it by batch size, and the batch is
     solved in padded chunks of ``qp.CHUNK`` through one compiled program (XLA's fusion depends
@@ -332,7 +337,7 @@ def test_the_same_answer_at_every_batch_size():
     assert (status == 1).all()
     for n in (8, 64):
         assert np.array_equal(_solve_batch(static, d, xs, u_prev, np.arange(n))[0], full[:n]), n
-    for i in range(0, 2005, 5):
+    for i in list(range(0, 2005, stride)) + [2004]:  # every 40th alone (default suite), every 5th (slow)
         one, s1, it1 = _solve_batch(static, d, xs, u_prev, np.array([i]))
         assert s1[0] == status[i] and it1[0] == it[i], i
         assert np.array_equal(one[0], full[i]), (i, one[0], full[i])
@@ -508,6 +513,7 @@ def _jitted_instance(m: int, rates: bool):
     return solve
 
 
+@pytest.mark.slow  # 44 s (eight compiled shapes); the case on record below stays in the default suite
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), m=st.sampled_from([2, 4, 7, 12]), rates=st.booleans(), scale=st.floats(1.0, 1e4),
        small_alpha=st.booleans())
@@ -589,6 +595,7 @@ def test_gradients_through_the_qp_at_active_constraints():
     check_grads(du, args, order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.slow  # 31 s; the QP's own gradients at active constraints (above) stay in the default suite
 def test_rollout_gradient_with_qp_matches_finite_differences(paper_cfg, paper_design):
     plant = paper_design[0]
     static = ng.Static(Np=20, N=3, n_constrained=3)
@@ -625,8 +632,8 @@ def test_safeguard_keeps_u_in_limits_when_the_search_is_cut_short(paper_cfg, pap
 # The real-time controller
 # ------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("controller", ["cmpc", "ng-cmpc"])
-@pytest.mark.parametrize("m", [3, 12])
+@pytest.mark.parametrize("controller,m", [("ng-cmpc", 3), ("cmpc", 12), pytest.param("cmpc", 3, marks=pytest.mark.slow),
+                                          pytest.param("ng-cmpc", 12, marks=pytest.mark.slow)])
 def test_realtime_engine_reproduces_jax_loop(controller, m):
     from ngmpc_jax.experiment import simulate
 
