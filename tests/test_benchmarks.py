@@ -177,6 +177,9 @@ def test_gradient_benchmark_smoke():
     out = bench("gradient", "--scenarios", 6, "--steps", 40, "--repeats", 1)
     assert out["n_params"] == 8 and out["loss_s"] > 0 and out["reverse_peak_rss_mb"] > 0
     assert out["central_differences_over_loss"] == 16
+    # the ratio is the median of alternated rounds in one process, each a gradient time over an objective time
+    rounds = out["reverse_over_loss_rounds"]
+    assert len(rounds) == 1 and out["reverse_over_loss"] == rounds[0] > 0
 
 
 @pytest.mark.slow  # heavy (the default suite stays under 15 min); .ci/run runs it
