@@ -117,6 +117,33 @@ def row_bounds(static, u_prev, dtype):
     return jnp.concatenate([lo, r * d_lo]), jnp.concatenate([hi, r * d_hi])
 
 
+def row_bound_rows(static, u_prev, dtype):
+    """:func:`row_bounds` as two tuples of ``P`` scalars (the same values, bit for bit), for the
+    rollout's per-sample test: under ``vmap`` each is a ``(B,)`` array, where a ``(P,)`` vector
+    is a ``(B, P)`` one that every sample builds with concatenations and reads back by slices."""
+    m = static.n_constrained
+    u_prev = jnp.asarray(u_prev, dtype)
+    lo, hi = [static.u_min - u_prev] * m, [static.u_max - u_prev] * m
+    if not static.has_rate_limits:
+        return tuple(lo), tuple(hi)
+    d_lo = jnp.asarray(-jnp.inf if static.du_min is None else static.du_min, dtype)
+    d_hi = jnp.asarray(jnp.inf if static.du_max is None else static.du_max, dtype)
+    lo[0], hi[0] = jnp.maximum(lo[0], d_lo), jnp.minimum(hi[0], d_hi)
+    return tuple(lo) + (d_lo,) * (m - 1), tuple(hi) + (d_hi,) * (m - 1)
+
+
+def _rows(x) -> list:
+    """A ``(K,)`` array or a tuple of ``K`` scalars as a list of ``K`` scalars."""
+    return list(x) if isinstance(x, (tuple, list)) else [x[i] for i in range(x.shape[0])]
+
+
+def _vec(x, one=None):
+    """A ``(K,)`` array or a tuple of ``K`` scalars as a ``(K,)`` array (each entry times ``one``)."""
+    if not isinstance(x, (tuple, list)):
+        return x if one is None else x * one
+    return jnp.stack([xi if one is None else xi * one for xi in x])
+
+
 class SearchState(NamedTuple):
     z: object       # (N,) current iterate
     slots: object   # (N,) int32: active one-sided constraint per slot, -1 if free
@@ -175,6 +202,22 @@ def _dot(a, b):
     return acc
 
 
+def _pick(mask, rows):
+    """``sum_r where(mask[r], rows[r], 0)`` for a one-hot ``mask (R,)`` and ``rows (R, ...)``: the
+    picked row (or zeros), exactly (a sum of zeros and at most one entry, so any order gives the
+    same bits; the accumulator starts at +0 as ``jnp.sum``'s does).
+
+    Written out as elementwise adds rather than ``jnp.sum(..., axis=0)``: under ``vmap`` that is a
+    reduction over a short inner axis of a ``(B, R, ...)`` array, which XLA's CPU backend hands to
+    a library (YNNPACK) fusion that took 190-280 us a call at B 8200 (a third of the rollout's time
+    at ``n_constrained = 3``), where these adds fuse into the search's elementwise kernels.
+    """
+    acc = jnp.zeros(rows.shape[1:], rows.dtype)
+    for r in range(rows.shape[0]):
+        acc = acc + jnp.where(mask[r], rows[r], jnp.zeros((), rows.dtype))
+    return acc
+
+
 def _violations(qd: QPData, cons: _Cons, z, z_u):
     """Normalised violations ``s (2P,)``, in counts ``v``, and the tolerances ``tau``."""
     Gz = _mv(qd.Ghat, z)
@@ -195,7 +238,7 @@ def _slot_normals(qd: QPData, cons: _Cons, slots):
     for i in range(slots.shape[0]):
         pick = (row[i] == jnp.arange(P, dtype=jnp.int32)) & (slots[i] >= 0)
         # exact: a sum of zeros and one entry per column
-        out.append(sgn[i] * jnp.sum(jnp.where(pick[:, None], qd.Ghat, 0.0), axis=0))
+        out.append(sgn[i] * _pick(pick, qd.Ghat))
     return jnp.stack(out)
 
 
@@ -285,7 +328,7 @@ def _search(qd: QPData, z_u, l, h, max_iter: int) -> SearchState:
         t1 = ratio[k]
         dd = _dot(d, d)
         indep = jnp.sqrt(dd) > dual_qp.DEP_FACTOR * eps
-        s_p = jnp.sum(jnp.where(idx == p, sv, 0.0))
+        s_p = _pick(idx == p, sv)
         t2 = jnp.where(indep, s_p / jnp.where(indep, dd, 1.0), jnp.inf)
         t = jnp.minimum(t1, t2)
         finite = jnp.isfinite(t)
@@ -325,7 +368,7 @@ def _polish(qd: QPData, z_u, l, h, slots):
     Q, R = _qr(_slot_normals(qd, cons, slots), active)
     P2 = cons.b.shape[0]
     j = jnp.where(active, slots, 0)
-    bs = jnp.sum(jnp.where(j[:, None] == jnp.arange(P2, dtype=jnp.int32)[None, :], cons.b[None, :], 0.0), axis=1)
+    bs = jnp.stack([_pick(j[i] == jnp.arange(P2, dtype=jnp.int32), cons.b) for i in range(N)])
     y = _forward_t(R, jnp.where(active, bs, 0.0), active)
     return z_u - _combine(jnp.stack([_dot(Q[i], z_u) for i in range(N)]), Q) + _combine(y, Q)
 
@@ -335,8 +378,8 @@ def _feasible(qd: QPData, z_u, l, h):
     test (:func:`_violations` at ``z = z_u``), row by row on scalars, so that under ``vmap``
     it is elementwise work on ``(B,)`` arrays rather than on ``(B, 2P)`` ones."""
     P, N = qd.Ghat.shape
-    eps = jnp.finfo(z_u.dtype).eps
-    zs = [z_u[k] for k in range(N)]
+    zs = _rows(z_u)
+    eps = jnp.finfo(zs[0].dtype).eps
     az = [jnp.abs(x) + jnp.abs(x) for x in zs]
     bad = jnp.zeros((), bool)
     for i in range(P):
@@ -369,21 +412,31 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
     where every scenario's unconstrained optimum is feasible (most) none of the search's setup
     runs either. The body reads ``z_u`` through the carry (times a one XLA cannot fold), or XLA
     hoists the search out of the loop and runs it at every sample.
-    """
-    def body(c):
-        zi = z_u * unfoldable_one(c[1][0], z_u.dtype)
-        s = _search(qd, zi, l, h, max_iter)
-        return jnp.zeros((), bool), _polish(qd, zi, l, h, s.slots), s.status.astype(z_u.dtype)
 
-    init = (~_feasible(qd, z_u, l, h), z_u, jnp.ones((), z_u.dtype))
+    ``z_u``, ``l`` and ``h`` are ``(N,)`` and ``(P,)`` arrays or tuples of scalars (the rollout's
+    :func:`constrained_du`): with tuples the per-sample test is elementwise on ``(B,)`` arrays
+    under ``vmap``, and the vectors are built only inside the loop (from the carry's one, so that
+    XLA does not hoist them out and build them at every sample).
+    """
+    dt = _rows(z_u)[0].dtype
+
+    def body(c):
+        one = unfoldable_one(c[1][0], dt)
+        zi, li, hi = _vec(z_u, one), _vec(l, one), _vec(h, one)
+        s = _search(qd, zi, li, hi, max_iter)
+        z = _polish(qd, zi, li, hi, s.slots)
+        return jnp.zeros((), bool), (tuple(_rows(z)) if isinstance(z_u, (tuple, list)) else z), s.status.astype(dt)
+
+    init = (~_feasible(qd, z_u, l, h), tuple(z_u) if isinstance(z_u, (tuple, list)) else z_u, jnp.ones((), dt))
     _, z, status = jax.lax.while_loop(lambda c: c[0], body, init)
-    return z, status
+    return _vec(z), status
 
 
 @_z.defjvp
 def _z_jvp(max_iter, primals, tangents):
-    s = _search(*map(jax.lax.stop_gradient, primals), max_iter)
-    z, dz = jax.jvp(lambda *a: _polish(*a, s.slots), primals, tangents)
+    qd, z_u, l, h = primals
+    s = _search(*map(jax.lax.stop_gradient, (qd, _vec(z_u), _vec(l), _vec(h))), max_iter)
+    z, dz = jax.jvp(lambda q, zu, lo, hi: _polish(q, _vec(zu), _vec(lo), _vec(hi), s.slots), primals, tangents)
     status = s.status.astype(z.dtype)
     return (z, status), (jnp.where(s.done, dz, jnp.zeros_like(dz)), jnp.zeros_like(status))
 
@@ -437,8 +490,8 @@ def constrained_du(design, static, xs, u_prev):
         du_unc = -dot(design.K_mpc, xs)
         return jnp.clip(jnp.where(jnp.isfinite(du_unc), du_unc, 0.0), lo, hi), jnp.zeros((), bool)
     qd = design.qp
-    z_u = -jnp.stack(matvec(qd.Kz, xs))
-    l, h = row_bounds(static, u_prev, z_u.dtype)
+    z_u = tuple(-x for x in matvec(qd.Kz, xs))
+    l, h = row_bound_rows(static, u_prev, z_u[0].dtype)
     z, status = _z(qd, z_u, l, h, default_iterations(static))
     du = _dot(qd.c, z)
     # Safeguard: hold the input if anything went non-finite, and never leave the first sample's interval.
