@@ -111,7 +111,9 @@ _MISS_NOTES = {
         "the whole batch with a `lax.cond` (a `custom_vmap` rule) measured the same (5.9e7), since the `cond` splits "
         "the body too. With the limits active (the rise), the loop also runs until the slowest scenario converges.",
     "reverse-mode gradient / objective":
-        "Across runs on this VM the ratio measured 3.2x to 4.3x (the objective's own time varies by 40 %). "
+        "The ratio is the median of rounds that alternate one objective and one gradient in one process "
+        "(`benchmarks.gradient`); on this 2-core VM the rounds of one run spread from about 2.6x to 6x, and the "
+        "objective's own time by up to 80 %. "
         "The checkpointed backward pass recomputes each 10-sample block (1x) and runs the transposed loop body "
         "(about 2-3x the forward body: the smooth metrics' log-sum-exp, sigmoid and square root, and the "
         "plant's piecewise perturbations).",
@@ -183,6 +185,11 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
     for mode in ("loss", "reverse", "forward"):
         ratio = 1.0 if mode == "loss" else g[f"{mode}_over_loss"]
         L.append(f"| {mode} | {g[f'{mode}_s']:.3f} | {ratio:.2f}x | {g[f'{mode}_peak_rss_mb']:.0f} |")
+    if "reverse_over_loss_rounds" in g:  # the times are each mode's own process; the reverse ratio is not their quotient
+        rounds = g["reverse_over_loss_rounds"]
+        L += ["", f"Wall times from each mode's own process (for its peak memory); the reverse ratio is the median of "
+              f"{len(rounds)} rounds alternating objective and gradient in one process ({min(rounds):.2f}x to "
+              f"{max(rounds):.2f}x), so that both sides of it ran in the same seconds."]
     L.append(f"| central differences | | {g['central_differences_over_loss']}x | |")
     t = r["tuning"]
     L += ["", "## Tuning, real time, compile", "",

@@ -200,7 +200,8 @@ def test_report_page_from_results(tmp_path):
          "numpy_loop": {"steps_per_s": 2e4, "command": "c"},
          "gradient": {"batch": 4096, "steps": 2000, "n_params": 8, "checkpoint_every": 10, "loss_s": 0.2, "reverse_s": 0.7,
                       "forward_s": 1.5, "loss_peak_rss_mb": 400, "reverse_peak_rss_mb": 900, "forward_peak_rss_mb": 600,
-                      "reverse_over_loss": 3.5, "forward_over_loss": 7.5, "central_differences_over_loss": 16, "command": "c"},
+                      "reverse_over_loss": 3.5, "reverse_over_loss_rounds": [3.0, 3.5, 4.25], "forward_over_loss": 7.5,
+                      "central_differences_over_loss": 16, "command": "c"},
          "montecarlo_1": {"scenario_steps_per_s": 3e7, "command": "c", "devices": 1},
          "montecarlo_all": {"scenario_steps_per_s": 5e7, "command": "c", "devices": 2},
          "montecarlo_physics": {"scenario_steps_per_s": 9e5, "command": "c", "devices": 2},
@@ -222,3 +223,5 @@ def test_report_page_from_results(tmp_path):
     # each ratio says its yardstick: float64 rollout against the float64 C loop
     assert "| JAX rollout, float64, n_c 1 | 1e+08 | 5,000x | 0.50x |" in text
     assert "| vectorised C, float64, 2 OpenMP threads | 2e+08 | 10,000x | 1.00x |" in text
+    # the reverse row's ratio is the alternated rounds' median, not reverse_s / loss_s (0.7 / 0.2), and says so
+    assert "| reverse | 0.700 | 3.50x | 900 |" in text and "median of 3 rounds" in text and "(3.00x to 4.25x)" in text
