@@ -87,6 +87,7 @@ def test_logs_compare_cannot_use_get_one_line(tmp_path, edit, needle):
     assert not (tmp_path / "c").exists()
 
 
+@pytest.mark.slow  # 23 s (three CLI runs on the physics plant); moves from a start stay in the default suite (test_rollout)
 def test_retract_moves_from_anywhere_in_the_stroke(tmp_path):
     """A log of retract and extend moves from 150 mm and 60 mm, made by the physics plant started
     at rest there (ngmpc simulate with experiment.start_mm): compare starts its simulation where

@@ -176,6 +176,7 @@ def test_montecarlo_same_seed_same_summary_on_1_and_2_devices(tmp_path):
     assert s3["metrics"] != s1["metrics"]
 
 
+@pytest.mark.slow  # 18 s (a Monte Carlo CLI run); the Jury test itself stays in the default suite (test_population)
 def test_unstable_scenarios_are_counted(tmp_path):
     # a dominant pole pushed past 1 for every draw: the linear loop fails the Jury test
     _, s = _mc(tmp_path, 1, "unstable", ["--set", "perturbations.pole_shift={dist='uniform', low=0.002, high=0.003}",
