@@ -202,6 +202,12 @@ def _dot(a, b):
     return acc
 
 
+PICK_UNROLL = 12
+"""Rows up to which :func:`_pick` is written out as adds. Unrolled for every row count, the
+solver at N 3, n_constrained 20 with rate limits (78 one-sided rows) compiled in 19.2 s against
+11.5 s (2026-12-23); the rollouts this targets (n_constrained 3, 6 or 10 rows) stay below it."""
+
+
 def _pick(mask, rows):
     """``sum_r where(mask[r], rows[r], 0)`` for a one-hot ``mask (R,)`` and ``rows (R, ...)``: the
     picked row (or zeros), exactly (a sum of zeros and at most one entry, so any order gives the
@@ -212,6 +218,9 @@ def _pick(mask, rows):
     a library (YNNPACK) fusion that took 190-280 us a call at B 8200 (a third of the rollout's time
     at ``n_constrained = 3``), where these adds fuse into the search's elementwise kernels.
     """
+    if rows.shape[0] > PICK_UNROLL:  # long: the unrolled adds cost more compile time than the library call saves
+        sel = mask.reshape(mask.shape + (1,) * (rows.ndim - 1))
+        return jnp.sum(jnp.where(sel, rows, jnp.zeros((), rows.dtype)), axis=0)
     acc = jnp.zeros(rows.shape[1:], rows.dtype)
     for r in range(rows.shape[0]):
         acc = acc + jnp.where(mask[r], rows[r], jnp.zeros((), rows.dtype))
