@@ -499,8 +499,8 @@ def constrained_du(design, static, xs, u_prev):
         du_unc = -dot(design.K_mpc, xs)
         return jnp.clip(jnp.where(jnp.isfinite(du_unc), du_unc, 0.0), lo, hi), jnp.zeros((), bool)
     qd = design.qp
-    z_u = tuple(-x for x in matvec(qd.Kz, xs))
-    l, h = row_bound_rows(static, u_prev, z_u[0].dtype)
+    z_u = -jnp.stack(matvec(qd.Kz, xs))
+    l, h = row_bounds(static, u_prev, z_u.dtype)
     z, status = _z(qd, z_u, l, h, default_iterations(static))
     du = _dot(qd.c, z)
     # Safeguard: hold the input if anything went non-finite, and never leave the first sample's interval.
