@@ -117,33 +117,6 @@ def row_bounds(static, u_prev, dtype):
     return jnp.concatenate([lo, r * d_lo]), jnp.concatenate([hi, r * d_hi])
 
 
-def row_bound_rows(static, u_prev, dtype):
-    """:func:`row_bounds` as two tuples of ``P`` scalars (the same values, bit for bit), for the
-    rollout's per-sample test: under ``vmap`` each is a ``(B,)`` array, where a ``(P,)`` vector
-    is a ``(B, P)`` one that every sample builds with concatenations and reads back by slices."""
-    m = static.n_constrained
-    u_prev = jnp.asarray(u_prev, dtype)
-    lo, hi = [static.u_min - u_prev] * m, [static.u_max - u_prev] * m
-    if not static.has_rate_limits:
-        return tuple(lo), tuple(hi)
-    d_lo = jnp.asarray(-jnp.inf if static.du_min is None else static.du_min, dtype)
-    d_hi = jnp.asarray(jnp.inf if static.du_max is None else static.du_max, dtype)
-    lo[0], hi[0] = jnp.maximum(lo[0], d_lo), jnp.minimum(hi[0], d_hi)
-    return tuple(lo) + (d_lo,) * (m - 1), tuple(hi) + (d_hi,) * (m - 1)
-
-
-def _rows(x) -> list:
-    """A ``(K,)`` array or a tuple of ``K`` scalars as a list of ``K`` scalars."""
-    return list(x) if isinstance(x, (tuple, list)) else [x[i] for i in range(x.shape[0])]
-
-
-def _vec(x, one=None):
-    """A ``(K,)`` array or a tuple of ``K`` scalars as a ``(K,)`` array (each entry times ``one``)."""
-    if not isinstance(x, (tuple, list)):
-        return x if one is None else x * one
-    return jnp.stack([xi if one is None else xi * one for xi in x])
-
-
 class SearchState(NamedTuple):
     z: object       # (N,) current iterate
     slots: object   # (N,) int32: active one-sided constraint per slot, -1 if free
@@ -387,8 +360,8 @@ def _feasible(qd: QPData, z_u, l, h):
     test (:func:`_violations` at ``z = z_u``), row by row on scalars, so that under ``vmap``
     it is elementwise work on ``(B,)`` arrays rather than on ``(B, 2P)`` ones."""
     P, N = qd.Ghat.shape
-    zs = _rows(z_u)
-    eps = jnp.finfo(zs[0].dtype).eps
+    eps = jnp.finfo(z_u.dtype).eps
+    zs = [z_u[k] for k in range(N)]
     az = [jnp.abs(x) + jnp.abs(x) for x in zs]
     bad = jnp.zeros((), bool)
     for i in range(P):
@@ -421,31 +394,21 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
     where every scenario's unconstrained optimum is feasible (most) none of the search's setup
     runs either. The body reads ``z_u`` through the carry (times a one XLA cannot fold), or XLA
     hoists the search out of the loop and runs it at every sample.
-
-    ``z_u``, ``l`` and ``h`` are ``(N,)`` and ``(P,)`` arrays or tuples of scalars (the rollout's
-    :func:`constrained_du`): with tuples the per-sample test is elementwise on ``(B,)`` arrays
-    under ``vmap``, and the vectors are built only inside the loop (from the carry's one, so that
-    XLA does not hoist them out and build them at every sample).
     """
-    dt = _rows(z_u)[0].dtype
-
     def body(c):
-        one = unfoldable_one(c[1][0], dt)
-        zi, li, hi = _vec(z_u, one), _vec(l, one), _vec(h, one)
-        s = _search(qd, zi, li, hi, max_iter)
-        z = _polish(qd, zi, li, hi, s.slots)
-        return jnp.zeros((), bool), (tuple(_rows(z)) if isinstance(z_u, (tuple, list)) else z), s.status.astype(dt)
+        zi = z_u * unfoldable_one(c[1][0], z_u.dtype)
+        s = _search(qd, zi, l, h, max_iter)
+        return jnp.zeros((), bool), _polish(qd, zi, l, h, s.slots), s.status.astype(z_u.dtype)
 
-    init = (~_feasible(qd, z_u, l, h), tuple(z_u) if isinstance(z_u, (tuple, list)) else z_u, jnp.ones((), dt))
+    init = (~_feasible(qd, z_u, l, h), z_u, jnp.ones((), z_u.dtype))
     _, z, status = jax.lax.while_loop(lambda c: c[0], body, init)
-    return _vec(z), status
+    return z, status
 
 
 @_z.defjvp
 def _z_jvp(max_iter, primals, tangents):
-    qd, z_u, l, h = primals
-    s = _search(*map(jax.lax.stop_gradient, (qd, _vec(z_u), _vec(l), _vec(h))), max_iter)
-    z, dz = jax.jvp(lambda q, zu, lo, hi: _polish(q, _vec(zu), _vec(lo), _vec(hi), s.slots), primals, tangents)
+    s = _search(*map(jax.lax.stop_gradient, primals), max_iter)
+    z, dz = jax.jvp(lambda *a: _polish(*a, s.slots), primals, tangents)
     status = s.status.astype(z.dtype)
     return (z, status), (jnp.where(s.done, dz, jnp.zeros_like(dz)), jnp.zeros_like(status))
 
