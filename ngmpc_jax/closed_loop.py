@@ -174,7 +174,6 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         perturbation_static = PerturbationStatic()
     elif perturbation_static is None:
         raise ValueError("perturbation_static is required with perturbation")
-    run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     n_dev = len(jax.devices()) if devices is None else len(devices)
     small = devices is None and B < MIN_SHARD * n_dev and jax.process_count() == 1
     local = n_dev == 1 or small or _is_tracer(distances_mm, params)
@@ -186,11 +185,12 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     batched = sharding.pad_batch(batched, n_pad)
     if local:
         args = {**batched, **shared}
+        run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     else:
         mesh = sharding.batch_mesh(devices)
         args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
-    out = run(args["params"], args["distances"], args["plant"], args["perturbation"], args["design_plant"],
-              args["start"])
+        run = _per_device(loop, perturbation_static, mesh, frozenset(batched))
+    out = run(*(args[k] for k in _ARGS))
     if not local and sharding.spans_processes(mesh):  # several processes: every one gets every scenario
         out = sharding.gather(out, mesh)
     out = jax.tree.map(lambda x: x[:B], out) if n_pad else out
@@ -198,6 +198,29 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         flat = lambda t: jax.tree.map(lambda x: x.reshape(-1), t)  # noqa: E731
         out = out._replace(metrics=flat(out.metrics), smooth=flat(out.smooth))
     return out
+
+
+_ARGS = ("params", "distances", "plant", "perturbation", "design_plant", "start")
+""":data:`rollout_jit`'s arguments in order, as :func:`rollout` names them."""
+
+
+@functools.lru_cache(maxsize=32)
+def _per_device(loop: LoopSpec, pstatic: PerturbationStatic, mesh, batched: frozenset):
+    """:data:`rollout_jit` run by each device of ``mesh`` on its own slice of the batch (``shard_map``).
+
+    Not left to the compiler's partitioner (``jit`` of sharded arguments): a ``while_loop`` whose
+    condition asks whether *any* scenario still needs work (the QP's run-once loop and its
+    active-set search, :mod:`ngmpc_jax.qp`) then becomes an all-reduce across the devices at
+    every sample and every search pass, and each device waits for the slowest. Per device, each
+    loop ends when its own scenarios are done; a scenario that is done is left as it is by
+    further passes, so the numbers do not change (``tests/test_rollout.py``: bit for bit on 1
+    and 2 devices, and no collective in the program). Measured on the 2-core VM, 2026-12-23: see
+    docs/performance.md.
+    """
+    b, s = sharding.PartitionSpec("batch"), sharding.PartitionSpec()
+    specs = tuple(b if k in batched else s for k in _ARGS)   # ``batched``: the names split over the devices
+    body = functools.partial(rollout_jit, loop=loop, pstatic=pstatic)
+    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=specs, out_specs=b, check_vma=False))
 
 
 MIN_SHARD = 64

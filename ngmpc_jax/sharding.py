@@ -1,11 +1,12 @@
 """Spreading a scenario batch over all devices with JAX's own sharding.
 
-The rollout is elementwise across scenarios, so sharding the leading (batch)
-axis over a one-dimensional mesh of every device needs no communication: each
-device runs its slice of the scan. The caller says which inputs are batched:
-a shape cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that does not divide by the device
-count is padded with copies of its last scenario and the padding is cut off
-afterwards, so results do not depend on the device count.
+The rollout is elementwise across scenarios, so sharding the leading (batch) axis over a
+one-dimensional mesh of every device needs no communication: each device runs its slice of the
+scan, under ``shard_map`` (:func:`ngmpc_jax.closed_loop.rollout`), so that a loop over "any
+scenario still working" asks only the device's own scenarios. The caller says which inputs are
+batched: a shape cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that
+does not divide by the device count is padded with copies of its last scenario and the padding
+is cut off afterwards, so results do not depend on the device count.
 
 On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set
 before JAX is imported) makes N host devices, one per core. Several processes

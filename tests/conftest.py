@@ -25,6 +25,17 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.toml"
 
 
+def on_host_devices(code: str, n: int = 2, timeout=None):
+    """Run the Python source ``code`` in a fresh process with ``n`` forced host devices (the device
+    count is fixed when JAX starts), from the repository root; the ``CompletedProcess``."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"}
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env=env,
+                          timeout=timeout)
+
+
 @pytest.fixture(scope="session")
 def paper_cfg():
     return ngmpc_jax.load_config(PAPER)

@@ -170,7 +170,9 @@ def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
 
 
 def test_results_do_not_depend_on_the_device_count(tmp_path):
-    """Regression: a batch of 3 on 2 devices (padding; B equals the plant's dimension 3)."""
+    """Regression: a batch of 3 on 2 devices (B equals the plant's dimension 3). Under
+    closed_loop.MIN_SHARD scenarios a device it stays on one device; the sharded path is checked by
+    test_the_sharded_qp_loop_runs_without_collectives_and_equals_one_device."""
     import json
     import os
     import subprocess
@@ -187,6 +189,46 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
         assert p.returncode == 0, p.stderr
         outs.append(json.loads(p.stdout))
     assert outs[0] == outs[1]
+
+
+def test_the_sharded_qp_loop_runs_without_collectives_and_equals_one_device():
+    """n_constrained 3 (the QP's while loops in the scan) over 2 host devices: bit for bit as on
+    one device, and the compiled program holds no collective. Left to the partitioner, each
+    loop's 'any scenario still working' became an all-reduce at every sample and search pass."""
+    from .conftest import PAPER, on_host_devices
+
+    code = """
+import jax, jax.numpy as jnp, numpy as np
+import ngmpc_jax as ng
+from ngmpc_jax import closed_loop
+assert len(jax.devices()) == 2
+cfg = ng.load_config(%r, ["mpc.n_constrained=3"])
+loop = ng.LoopSpec.from_config(cfg, "ng-cmpc", dtype="float32", smooth=False).replace(steps=300)
+dist = jnp.linspace(2.0, cfg.plant.stroke_mm, 150)
+seen = []
+made = closed_loop._per_device
+def spy(*a):
+    f = made(*a)
+    def g(*args):
+        seen.append((f, args))
+        return f(*args)
+    return g
+closed_loop._per_device = spy
+runs = [ng.rollout(loop, loop.controller.params(cfg), dist, ng.plant_from_config(cfg.plant), devices=d)
+        for d in (jax.devices()[:1], jax.devices())]
+assert len(seen) == 1, len(seen)
+assert float(jnp.max(jnp.abs(runs[0].metrics.overshoot_pct))) > 0
+for a, b in zip(jax.tree.leaves(runs[0].metrics), jax.tree.leaves(runs[1].metrics)):
+    assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+f, args = seen[0]
+hlo = f.lower(*args).compile().as_text()
+assert "while" in hlo
+bad = [w for w in ("all-reduce", "all-gather", "collective-permute", "all-to-all") if w in hlo]
+assert not bad, bad
+print("ok")
+""" % str(PAPER)
+    p = on_host_devices(code)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
 
 
 def test_smooth_false_keeps_exact_metrics(paper_cfg, paper_design):
