@@ -2,9 +2,6 @@
 small modules; a sixth controller added by one module and one registry line."""
 
 import ast
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -14,7 +11,7 @@ import pytest
 import ngmpc_jax as ng
 from ngmpc_jax import controllers
 
-from .conftest import PAPER, ROOT
+from .conftest import PAPER, ROOT, on_host_devices
 from .example_controller import PD
 
 PACKAGES = {"ngmpc_jax": set(), "tuning": {"ngmpc_jax"}, "ngmpc_cli": {"ngmpc_jax", "tuning"}}
@@ -110,8 +107,7 @@ for name in ("pi", "pfc-o", "ng-cmpc"):
         assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True), name
 print("ok")
 """ % str(PAPER)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    p = on_host_devices(code)
     assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
 
 

@@ -3,8 +3,6 @@ against known optima, per-candidate evaluations, the Jury test and hand-computed
 
 import contextlib
 import math
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -224,13 +222,11 @@ def test_a_generation_on_two_host_devices_finishes_and_equals_one_device():
     work no thread was left to run. With the eigenvalues one matrix per call it finishes, and
     gives one device's numbers exactly."""
     import subprocess
-    import sys
 
-    root = Path(__file__).resolve().parents[1]
+    from .conftest import on_host_devices
+
     try:
-        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-        p = subprocess.run([sys.executable, "-c", _TWO_DEVICE_EVALUATION], cwd=root, capture_output=True, text=True,
-                           timeout=240, env=env)
+        p = on_host_devices(_TWO_DEVICE_EVALUATION, timeout=240)
     except subprocess.TimeoutExpired:
         pytest.fail("the batched evaluation on two host devices did not finish in 240 s (the geev deadlock)")
     assert p.returncode == 0, p.stderr[-2000:]
