@@ -183,14 +183,13 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     (batched if loop.controller.batched(params) else shared)["params"] = params
     (batched if plants.batch_axis(plant) == 0 else shared)["plant"] = plant
     batched = sharding.pad_batch(batched, n_pad)
+    run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     if local:
         args = {**batched, **shared}
-        run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
+        out = run(*(args[k] for k in _ARGS))
     else:
         mesh = sharding.batch_mesh(devices)
-        args = {**sharding.shard_batch(batched, mesh), **sharding.replicate(shared, mesh)}
-        run = _per_device(loop, perturbation_static, mesh, frozenset(batched))
-    out = run(*(args[k] for k in _ARGS))
+        out = sharding.per_device(lambda b, s: run(*({**b, **s}[k] for k in _ARGS)), mesh, batched, shared)
     if not local and sharding.spans_processes(mesh):  # several processes: every one gets every scenario
         out = sharding.gather(out, mesh)
     out = jax.tree.map(lambda x: x[:B], out) if n_pad else out
@@ -202,25 +201,6 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
 
 _ARGS = ("params", "distances", "plant", "perturbation", "design_plant", "start")
 """:data:`rollout_jit`'s arguments in order, as :func:`rollout` names them."""
-
-
-@functools.lru_cache(maxsize=32)
-def _per_device(loop: LoopSpec, pstatic: PerturbationStatic, mesh, batched: frozenset):
-    """:data:`rollout_jit` run by each device of ``mesh`` on its own slice of the batch (``shard_map``).
-
-    Not left to the compiler's partitioner (``jit`` of sharded arguments): a ``while_loop`` whose
-    condition asks whether *any* scenario still needs work (the QP's run-once loop and its
-    active-set search, :mod:`ngmpc_jax.qp`) then becomes an all-reduce across the devices at
-    every sample and every search pass, and each device waits for the slowest. Per device, each
-    loop ends when its own scenarios are done; a scenario that is done is left as it is by
-    further passes, so the numbers do not change (``tests/test_rollout.py``: bit for bit on 1
-    and 2 devices, and no collective in the program). Measured on the 2-core VM, 2026-12-23: see
-    docs/performance.md.
-    """
-    b, s = sharding.PartitionSpec("batch"), sharding.PartitionSpec()
-    specs = tuple(b if k in batched else s for k in _ARGS)   # ``batched``: the names split over the devices
-    body = functools.partial(rollout_jit, loop=loop, pstatic=pstatic)
-    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=specs, out_specs=b, check_vma=False))
 
 
 MIN_SHARD = 64

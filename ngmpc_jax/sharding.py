@@ -1,12 +1,18 @@
 """Spreading a scenario batch over all devices with JAX's own sharding.
 
 The rollout is elementwise across scenarios, so sharding the leading (batch) axis over a
-one-dimensional mesh of every device needs no communication: each device runs its slice of the
-scan, under ``shard_map`` (:func:`ngmpc_jax.closed_loop.rollout`), so that a loop over "any
-scenario still working" asks only the device's own scenarios. The caller says which inputs are
-batched: a shape cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that
-does not divide by the device count is padded with copies of its last scenario and the padding
-is cut off afterwards, so results do not depend on the device count.
+one-dimensional mesh of every device needs no communication. :func:`per_device` runs the
+*one-device* program on each device's slice of the batch and assembles the slices into one
+array sharded over the mesh. It does not hand a partitioned program to XLA (``jit`` of sharded
+arguments, or ``shard_map``): that compiles a different program, whose float32 arithmetic was
+seen to differ from one device's by an ulp in the QP's search (and a stick-slip plant then
+amplifies the ulp into a different trajectory), and left to the partitioner a ``while_loop``
+over "any scenario still working" becomes an all-reduce at every iteration. Because each
+scenario's numbers do not depend on the batch it is run in (``tests/test_rollout.py``), the
+results do not depend on the device count. The caller says which inputs are batched: a shape
+cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that does not divide
+by the device count is padded with copies of its last scenario and the padding is cut off
+afterwards.
 
 On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set
 before JAX is imported) makes N host devices, one per core. Several processes
@@ -25,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "spans_processes", "gather"]
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "per_device", "local_copies", "LocalCopies", "spans_processes", "gather"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -49,6 +55,55 @@ def shard_batch(tree, mesh: Mesh):
 def replicate(tree, mesh: Mesh):
     """Place every leaf of ``tree`` whole on every device of ``mesh``."""
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def per_device(fn, mesh: Mesh, batched, shared):
+    """``fn(batched, shared)`` (a jitted function of two pytrees) run by each of this process's
+    devices of ``mesh`` on its own slice of ``batched`` (every leaf split along axis 0, which must
+    divide by the mesh size) with the whole of ``shared`` (a pytree, or :func:`local_copies` of
+    one); the outputs (every leaf batched along axis 0) as one array sharded over ``mesh``, like
+    ``jit`` of sharded arguments would give.
+
+    Each device runs the program ``fn`` compiles for one device, so that the numbers are those of
+    a one-device run (see the module docstring). The calls are dispatched one after the other
+    and run at the same time (JAX dispatches asynchronously); the first call on each device
+    compiles for that device. Every process passes the same arguments (as with ``jit``); each
+    computes the slices of its own devices.
+    """
+    n = mesh.size
+    rows = {int(np.shape(x)[0]) for x in jax.tree.leaves(batched)}
+    if len(rows) != 1 or next(iter(rows)) % n:
+        raise ValueError(f"per_device: the batched leaves have {sorted(rows)} rows, not one count dividing by {n}")
+    per = next(iter(rows)) // n
+    copies = shared if isinstance(shared, LocalCopies) else local_copies(shared, mesh)
+    me = jax.process_index()
+    # every slice is cut before any device starts: a slice of an array on device 0 is queued on
+    # device 0, and would wait there for device 0's run to end (measured: the two devices then ran
+    # one after the other)
+    parts = [(d, jax.device_put(jax.tree.map(lambda x: x[i * per:(i + 1) * per], batched), d))
+             for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
+    outs = [fn(part, copies[d]) for d, part in parts]
+    # finished before anything else is queued: a program over several devices (the caller's
+    # slicing of the sharded result) queued behind them deadlocked XLA's CPU thread pool (one
+    # device's part waiting at its all-gather on the pool thread that the other device's run
+    # needed; 2 of 10 runs on the 2-core VM, XLA's 40 s rendezvous timeout, then abort)
+    jax.block_until_ready(outs)
+    leaves, trees = zip(*(jax.tree.flatten(o) for o in outs))
+    split = NamedSharding(mesh, PartitionSpec("batch"))
+    glob = [jax.make_array_from_single_device_arrays((x[0].shape[0] * n,) + x[0].shape[1:], split, list(x))
+            for x in zip(*leaves)]
+    return jax.tree.unflatten(trees[0], glob)
+
+
+class LocalCopies(dict):
+    """``{device: tree}``: a pytree placed whole on each of this process's devices of a mesh."""
+
+
+def local_copies(tree, mesh: Mesh) -> LocalCopies:
+    """``tree`` copied whole to each of this process's devices of ``mesh`` (for :func:`per_device`:
+    made once, reused by every call)."""
+    me = jax.process_index()
+    return LocalCopies({d: jax.device_put(tree, d) for d in mesh.devices.flat if d.process_index == me})
 
 
 def spans_processes(mesh: Mesh) -> bool:

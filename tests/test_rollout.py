@@ -172,7 +172,7 @@ def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
 def test_results_do_not_depend_on_the_device_count(tmp_path):
     """Regression: a batch of 3 on 2 devices (B equals the plant's dimension 3). Under
     closed_loop.MIN_SHARD scenarios a device it stays on one device; the sharded path is checked by
-    test_the_sharded_qp_loop_runs_without_collectives_and_equals_one_device."""
+    test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant."""
     import json
     import os
     import subprocess
@@ -191,42 +191,35 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
     assert outs[0] == outs[1]
 
 
-def test_the_sharded_qp_loop_runs_without_collectives_and_equals_one_device():
-    """n_constrained 3 (the QP's while loops in the scan) over 2 host devices: bit for bit as on
-    one device, and the compiled program holds no collective. Left to the partitioner, each
-    loop's 'any scenario still working' became an all-reduce at every sample and search pass."""
-    from .conftest import PAPER, on_host_devices
+def test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant():
+    """n_constrained 3 (the QP's while loops in the scan), float32, the physics plant (stick-slip)
+    with perturbed rigs and a three-step profile, over 2 host devices: every stored command bit
+    for bit as on one device, and the work really split over both. Handed to XLA as one
+    partitioned program (``shard_map``, or ``jit`` of sharded arguments), the QP's float32
+    arithmetic differed by an ulp at sample 40 of one rig and stick-slip made that 17,242 of
+    135,000 commands different, by up to 25.6 counts."""
+    from .conftest import ROOT, on_host_devices
 
     code = """
 import jax, jax.numpy as jnp, numpy as np
 import ngmpc_jax as ng
-from ngmpc_jax import closed_loop
+from ngmpc_jax.scenarios import draw_scenarios, perturbation_arrays, perturbation_static, simulated_plant
 assert len(jax.devices()) == 2
 cfg = ng.load_config(%r, ["mpc.n_constrained=3"])
-loop = ng.LoopSpec.from_config(cfg, "ng-cmpc", dtype="float32", smooth=False).replace(steps=300)
-dist = jnp.linspace(2.0, cfg.plant.stroke_mm, 150)
-seen = []
-made = closed_loop._per_device
-def spy(*a):
-    f = made(*a)
-    def g(*args):
-        seen.append((f, args))
-        return f(*args)
-    return g
-closed_loop._per_device = spy
-runs = [ng.rollout(loop, loop.controller.params(cfg), dist, ng.plant_from_config(cfg.plant), devices=d)
+loop = ng.LoopSpec.from_config(cfg, "ng-cmpc", dtype="float32", smooth=False)
+loop = loop.replace(profile=((0, 50.0), (300, 150.0), (600, 30.0)), steps=900, trajectories=True)
+B = 150
+scen = draw_scenarios(cfg, B, 7)
+runs = [ng.rollout(loop, loop.controller.params(cfg), jnp.zeros(B), simulated_plant(cfg, scen, 1),
+                   ng.plant_from_config(cfg.plant), perturbation=perturbation_arrays(scen, 0),
+                   perturbation_static=perturbation_static(cfg, scen), devices=d)
         for d in (jax.devices()[:1], jax.devices())]
-assert len(seen) == 1, len(seen)
-assert float(jnp.max(jnp.abs(runs[0].metrics.overshoot_pct))) > 0
-for a, b in zip(jax.tree.leaves(runs[0].metrics), jax.tree.leaves(runs[1].metrics)):
-    assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
-f, args = seen[0]
-hlo = f.lower(*args).compile().as_text()
-assert "while" in hlo
-bad = [w for w in ("all-reduce", "all-gather", "collective-permute", "all-to-all") if w in hlo]
-assert not bad, bad
+assert len(runs[1].us.sharding.device_set) == 2, runs[1].us.sharding
+assert np.ptp(np.asarray(runs[0].us)) > 100
+for a, b in zip(jax.tree.leaves(runs[0]), jax.tree.leaves(runs[1])):
+    assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True), int(np.sum(np.asarray(a) != np.asarray(b)))
 print("ok")
-""" % str(PAPER)
+""" % str(ROOT / "configs" / "physics.toml")
     p = on_host_devices(code)
     assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
 
