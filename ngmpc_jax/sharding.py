@@ -24,6 +24,8 @@ whole result before anything converts it to NumPy.
 
 from __future__ import annotations
 
+import functools
+
 from . import _x64  # noqa: F401  (float64 on)
 
 import jax
@@ -80,8 +82,8 @@ def per_device(fn, mesh: Mesh, batched, shared):
     # every slice is cut before any device starts: a slice of an array on device 0 is queued on
     # device 0, and would wait there for device 0's run to end (measured: the two devices then ran
     # one after the other)
-    parts = [(d, jax.device_put(jax.tree.map(lambda x: x[i * per:(i + 1) * per], batched), d))
-             for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
+    pieces = _split(batched, n)
+    parts = [(d, jax.device_put(pieces[i], d)) for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
     outs = [fn(part, copies[d]) for d, part in parts]
     # finished before anything else is queued: a program over several devices (the caller's
     # slicing of the sharded result) queued behind them deadlocked XLA's CPU thread pool (one
@@ -93,6 +95,14 @@ def per_device(fn, mesh: Mesh, batched, shared):
     glob = [jax.make_array_from_single_device_arrays((x[0].shape[0] * n,) + x[0].shape[1:], split, list(x))
             for x in zip(*leaves)]
     return jax.tree.unflatten(trees[0], glob)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _split(tree, n: int):
+    """``tree`` cut along axis 0 into ``n`` equal pieces, in one program (a slice a leaf and a
+    device each compiled on its own: 163 compiles in the first Monte Carlo call, 6.3 s)."""
+    per = jax.tree.leaves(tree)[0].shape[0] // n
+    return tuple(jax.tree.map(lambda x: x[i * per:(i + 1) * per], tree) for i in range(n))
 
 
 class LocalCopies(dict):
