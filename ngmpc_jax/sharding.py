@@ -76,7 +76,6 @@ def per_device(fn, mesh: Mesh, batched, shared):
     rows = {int(np.shape(x)[0]) for x in jax.tree.leaves(batched)}
     if len(rows) != 1 or next(iter(rows)) % n:
         raise ValueError(f"per_device: the batched leaves have {sorted(rows)} rows, not one count dividing by {n}")
-    per = next(iter(rows)) // n
     copies = shared if isinstance(shared, LocalCopies) else local_copies(shared, mesh)
     me = jax.process_index()
     # every slice is cut before any device starts: a slice of an array on device 0 is queued on
