@@ -8,8 +8,9 @@ arguments, or ``shard_map``): that compiles a different program, whose float32 a
 seen to differ from one device's by an ulp in the QP's search (and a stick-slip plant then
 amplifies the ulp into a different trajectory), and left to the partitioner a ``while_loop``
 over "any scenario still working" becomes an all-reduce at every iteration. Because each
-scenario's numbers do not depend on the batch it is run in (``tests/test_rollout.py``), the
-results do not depend on the device count. The caller says which inputs are batched: a shape
+scenario's numbers do not depend on the batch it is run in (``tests/test_rollout.py``, on
+CPU), the results do not depend on the device count. On GPUs that batch-size independence is not
+tested here (none was at hand): XLA may pick other kernels for other shapes there. The caller says which inputs are batched: a shape
 cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that does not divide
 by the device count is padded with copies of its last scenario and the padding is cut off
 afterwards.
@@ -73,11 +74,16 @@ def per_device(fn, mesh: Mesh, batched, shared):
     computes the slices of its own devices.
     """
     n = mesh.size
+    me = jax.process_index()
+    if not any(d.process_index == me for d in mesh.devices.flat):
+        raise ValueError(f"per_device: the mesh holds none of process {me}'s devices; every process of a "
+                         "multi-process run needs devices in it")
+    if any(np.ndim(x) == 0 for x in jax.tree.leaves(batched)):
+        raise ValueError("per_device: a batched leaf is a scalar; every batched leaf needs a leading batch axis")
     rows = {int(np.shape(x)[0]) for x in jax.tree.leaves(batched)}
     if len(rows) != 1 or next(iter(rows)) % n:
         raise ValueError(f"per_device: the batched leaves have {sorted(rows)} rows, not one count dividing by {n}")
     copies = shared if isinstance(shared, LocalCopies) else local_copies(shared, mesh)
-    me = jax.process_index()
     # every slice is cut before any device starts: a slice of an array on device 0 is queued on
     # device 0, and would wait there for device 0's run to end (measured: the two devices then ran
     # one after the other)
@@ -90,6 +96,8 @@ def per_device(fn, mesh: Mesh, batched, shared):
     # needed; 2 of 10 runs on the 2-core VM, XLA's 40 s rendezvous timeout, then abort)
     jax.block_until_ready(outs)
     leaves, trees = zip(*(jax.tree.flatten(o) for o in outs))
+    if any(np.ndim(x) == 0 for x in leaves[0]):
+        raise ValueError("per_device: fn returned a scalar leaf; every output leaf needs the leading batch axis")
     split = NamedSharding(mesh, PartitionSpec("batch"))
     glob = [jax.make_array_from_single_device_arrays((x[0].shape[0] * n,) + x[0].shape[1:], split, list(x))
             for x in zip(*leaves)]

@@ -363,3 +363,39 @@ def test_computed_once_changes_no_bit_of_any_value():
         assert np.all(np.asarray(a) == 1.0)
         (n,) = computed_once(dt(1.0), dt(np.nan))
         assert np.isnan(n)
+
+
+def test_per_device_against_numpy_and_its_errors():
+    """sharding.per_device on 2 host devices: each device's rows land where a P('batch') array
+    keeps them, mixed dtypes and ranks, a shared Python float, a reversed device order; the
+    values against NumPy. Bad inputs: one ValueError line each, naming what is wrong."""
+    from .conftest import on_host_devices
+
+    code = """
+import jax, jax.numpy as jnp, numpy as np
+from ngmpc_jax import sharding
+devs = jax.devices()
+assert len(devs) == 2
+f = jax.jit(lambda b, s: {"y": b["x"] * s["k"] + b["i"].astype(jnp.float32)[:, None], "n": jnp.sum(b["x"], axis=1)})
+x = np.arange(24, dtype=np.float32).reshape(8, 3)
+i = np.arange(8, dtype=np.int16)
+for order in (devs, devs[::-1]):
+    mesh = sharding.batch_mesh(order)
+    out = sharding.per_device(f, mesh, {"x": x, "i": i}, {"k": 2.0})
+    assert np.array_equal(np.asarray(out["y"]), x * 2.0 + i[:, None].astype(np.float32))
+    assert np.array_equal(np.asarray(out["n"]), x.sum(axis=1))
+    assert [s.device for s in sorted(out["y"].addressable_shards, key=lambda s: s.index[0].start)] == list(order)
+mesh = sharding.batch_mesh(devs)
+bad = [({"x": x[:7], "i": i[:7]}, f, "rows"), ({"x": x, "i": np.int16(3)}, f, "scalar"),
+       ({"x": x, "i": i}, jax.jit(lambda b, s: {"t": jnp.sum(b["x"])}), "scalar leaf")]
+for b, g, word in bad:
+    try:
+        sharding.per_device(g, mesh, b, {"k": 2.0})
+    except ValueError as e:
+        assert word in str(e) and "\\n" not in str(e), str(e)
+    else:
+        raise AssertionError(word)
+print("ok")
+"""
+    p = on_host_devices(code)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
