@@ -9,11 +9,11 @@ seen to differ from one device's by an ulp in the QP's search (and a stick-slip 
 amplifies the ulp into a different trajectory), and left to the partitioner a ``while_loop``
 over "any scenario still working" becomes an all-reduce at every iteration. Because each
 scenario's numbers do not depend on the batch it is run in (``tests/test_rollout.py``, on
-CPU), the results do not depend on the device count. On GPUs that batch-size independence is not
-tested here (none was at hand): XLA may pick other kernels for other shapes there. The caller says which inputs are batched: a shape
-cannot tell (a 3 x 3 plant matrix looks batched in a batch of 3). A batch that does not divide
-by the device count is padded with copies of its last scenario and the padding is cut off
-afterwards.
+CPU), the results do not depend on the device count. On GPUs that batch-size independence is
+not tested here (none was at hand): XLA may pick other kernels for other shapes there. The
+caller says which inputs are batched: a shape cannot tell (a 3 x 3 plant matrix looks batched
+in a batch of 3). A batch that does not divide by the device count is padded with copies of
+its last scenario and the padding is cut off afterwards.
 
 On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set
 before JAX is imported) makes N host devices, one per core. Several processes
@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "per_device", "local_copies", "LocalCopies", "spans_processes", "gather"]
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "per_device", "spans_processes", "gather"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -63,9 +63,9 @@ def replicate(tree, mesh: Mesh):
 def per_device(fn, mesh: Mesh, batched, shared):
     """``fn(batched, shared)`` (a jitted function of two pytrees) run by each of this process's
     devices of ``mesh`` on its own slice of ``batched`` (every leaf split along axis 0, which must
-    divide by the mesh size) with the whole of ``shared`` (a pytree, or :func:`local_copies` of
-    one); the outputs (every leaf batched along axis 0) as one array sharded over ``mesh``, like
-    ``jit`` of sharded arguments would give.
+    divide by the mesh size) with the whole of ``shared`` (a pytree); the outputs (every leaf
+    batched along axis 0) as one array sharded over ``mesh``, like ``jit`` of sharded arguments
+    would give.
 
     Each device runs the program ``fn`` compiles for one device, so that the numbers are those of
     a one-device run (see the module docstring). The calls are dispatched one after the other
@@ -83,13 +83,13 @@ def per_device(fn, mesh: Mesh, batched, shared):
     rows = {int(np.shape(x)[0]) for x in jax.tree.leaves(batched)}
     if len(rows) != 1 or next(iter(rows)) % n:
         raise ValueError(f"per_device: the batched leaves have {sorted(rows)} rows, not one count dividing by {n}")
-    copies = shared if isinstance(shared, LocalCopies) else local_copies(shared, mesh)
     # every slice is cut before any device starts: a slice of an array on device 0 is queued on
     # device 0, and would wait there for device 0's run to end (measured: the two devices then ran
     # one after the other)
     pieces = _split(batched, n)
-    parts = [(d, jax.device_put(pieces[i], d)) for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
-    outs = [fn(part, copies[d]) for d, part in parts]
+    parts = [(jax.device_put(pieces[i], d), jax.device_put(shared, d))
+             for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
+    outs = [fn(b, s) for b, s in parts]
     # finished before anything else is queued: a program over several devices (the caller's
     # slicing of the sharded result) queued behind them deadlocked XLA's CPU thread pool (one
     # device's part waiting at its all-gather on the pool thread that the other device's run
@@ -110,17 +110,6 @@ def _split(tree, n: int):
     device each compiled on its own: 163 compiles in the first Monte Carlo call, 6.3 s)."""
     per = jax.tree.leaves(tree)[0].shape[0] // n
     return tuple(jax.tree.map(lambda x: x[i * per:(i + 1) * per], tree) for i in range(n))
-
-
-class LocalCopies(dict):
-    """``{device: tree}``: a pytree placed whole on each of this process's devices of a mesh."""
-
-
-def local_copies(tree, mesh: Mesh) -> LocalCopies:
-    """``tree`` copied whole to each of this process's devices of ``mesh`` (for :func:`per_device`:
-    made once, reused by every call)."""
-    me = jax.process_index()
-    return LocalCopies({d: jax.device_put(tree, d) for d in mesh.devices.flat if d.process_index == me})
 
 
 def spans_processes(mesh: Mesh) -> bool:
