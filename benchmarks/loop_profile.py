@@ -12,6 +12,13 @@ instruction that several kernels recompute is counted once per kernel: that dupl
 is what the count is for. ``inner_loops`` gives the same per pass of each loop inside the
 scanned body, at any depth (with ``--n-constrained`` above 1: the QP's run-at-most-once loop,
 depth 1, and its search, depth 2), which run only at the samples where some scenario needs them.
+
+``--population P`` profiles the population evaluator's program instead
+(:func:`tuning.population.batched_loss` on one device, a generation of ``P`` candidates on the
+config's tuning batch): candidates ``vmap``-ed over scenarios that share their references, so
+arrays of two batch axes meet arrays of one. Its scanned step is the innermost loop (the
+checkpointed block of ``tuning.checkpoint_every`` samples), and the work per scenario-step is
+per candidate and scenario. ``n_constrained`` 1 only there (no loop inside the step).
 """
 
 from __future__ import annotations
@@ -44,6 +51,16 @@ def scan_body_stats(hlo: str) -> dict:
     return out
 
 
+def innermost_body_stats(hlo: str) -> dict:
+    """:func:`_body_stats` of the while body without loops inside that holds the most work."""
+    comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
+    leaves = [b for b in _WHILE_BODY.findall(hlo) if not _WHILE_BODY.search(comps.get(b, ""))]
+    stats = [_body_stats(comps, b) for b in leaves]
+    out = max(stats, key=lambda x: x["ops_per_scenario_step"])
+    out["inner_loops"] = []
+    return out
+
+
 def _nested(comps: dict, body: str, depth: int = 1) -> list:
     """``(body, depth)`` of every while loop inside ``body``, outer before inner."""
     out = []
@@ -56,7 +73,7 @@ def _body_stats(comps: dict, body: str) -> dict:
     fusions, copies, ops, per_kernel = 0, 0, Counter(), []
     for line in comps[body].splitlines():
         m = re.search(r"= (\S+) fusion\(.*?calls=%?([\w.\-]+)", line)
-        if m and re.match(r"\w+\[\d+\]", m.group(1)):
+        if m and re.match(r"\w+\[\d+(,\d+)?\]", m.group(1)):
             ins = [x for x in comps.get(m.group(2), "").splitlines() if "=" in x and not _NOT_WORK.search(x)]
             fusions += 1
             per_kernel.append(len(ins))
@@ -74,8 +91,12 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--n-constrained", type=int, default=1)
     ap.add_argument("--config", default="configs/paper.toml")
+    ap.add_argument("--population", type=int, default=0, metavar="P",
+                    help="profile the population evaluator's program for a generation of P candidates instead")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.population and args.n_constrained != 1:
+        ap.error("--population profiles n_constrained 1 only")
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["XLA_FLAGS"] = f"--xla_dump_to={tmp} --xla_force_host_platform_device_count=1"
         import jax
@@ -84,6 +105,12 @@ def main(argv=None) -> int:
         import ngmpc_jax as ng
 
         cfg = ng.load_config(args.config, [f"mpc.n_constrained={args.n_constrained}"])
+        if args.population:
+            stats = _population(cfg, args.population, Path(tmp))
+            out = {"benchmark": "loop_profile", "population": args.population, "dtype": cfg.tuning.dtype,
+                   "n_constrained": 1, "backend": jax.default_backend(), **stats}
+            return emit(out, args.json, f"population step: {out['kernels_per_sample']} kernels, "
+                        f"{out['ops_per_scenario_step']} elementwise ops per candidate-scenario-step")
         spec = ng.LoopSpec("ng-cmpc", ng.static_from_config(cfg), args.steps, cfg.plant.Ts, dtype=args.dtype, smooth=False)
         res = ng.rollout(spec, ng.params_from_config(cfg), jnp.linspace(5.0, cfg.plant.stroke_mm, args.batch),
                          ng.plant_from_config(cfg.plant))
@@ -98,6 +125,25 @@ def main(argv=None) -> int:
                 f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})"
                 + "".join(f"; inner loop {i + 1} (depth {x['depth']}): {x['kernels_per_sample']} kernels, "
                           f"{x['ops_per_scenario_step']} ops per pass" for i, x in enumerate(out["inner_loops"])))
+
+
+def _population(cfg, P: int, tmp: Path) -> dict:
+    import jax
+    import numpy as np
+
+    from tuning import population
+    from tuning.problem import make_problem
+
+    prob = make_problem(cfg)
+    data, theta0 = prob.data(), prob.theta0()
+    rng = np.random.default_rng(0)
+    X = population.flatten(theta0)[None, :] + 0.1 * rng.standard_normal((P, population.flatten(theta0).size))
+    run = population.batched_loss(prob.loss, prob.certified, devices=jax.devices()[:1])
+    jax.block_until_ready(run(population.unflatten(X, theta0), data))
+    files = sorted(tmp.glob("*jit_local*after_optimizations.txt"), key=lambda p: p.stat().st_size)
+    if not files:
+        raise SystemExit("loop_profile: XLA wrote no optimised HLO of the population evaluator")
+    return innermost_body_stats(files[-1].read_text())
 
 
 if __name__ == "__main__":

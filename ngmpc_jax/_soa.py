@@ -44,7 +44,7 @@ def to_tuple(v):
     return tuple(v[i] for i in range(v.shape[0]))
 
 
-def computed_once(ref, *xs) -> tuple:
+def computed_once(*xs) -> tuple:
     """``xs`` unchanged, bit for bit, but each computed once per sample by XLA's CPU backend.
 
     XLA's CPU fusion gives every output of the scanned loop body its own kernel and copies
@@ -54,12 +54,20 @@ def computed_once(ref, *xs) -> tuple:
     scenario-step where the law has about 130 (``python -m benchmarks.loop_profile``). XLA does
     not duplicate an expensive producer such as a floating-point division: it gets a kernel of
     its own whose result the consumers read. So each ``x`` is divided by a ``one`` that is 1 at
-    run time but that XLA cannot fold: ``(bits(ref) | 1) & 1``, 1 for every bit pattern of
-    ``ref``. ``x / 1`` is exact in IEEE 754 for every ``x`` (NaN, infinities and -0 included),
+    run time but that XLA cannot fold: ``(bits(x) | 1) & 1``, 1 for every bit pattern of
+    ``x``. ``x / 1`` is exact in IEEE 754 for every ``x`` (NaN, infinities and -0 included),
     so the numbers do not change; gradients pass through unchanged (``d(x / 1) = dx``).
     Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
+
+    The ``one`` is made from ``x``'s own bits, so it has ``x``'s shape under any ``vmap``. Made
+    from another array with fewer batch axes (it was the reference, until 2026-12-24), XLA
+    rewrites ``x / broadcast(one)`` as ``x * broadcast(1 / one)``, the division leaves ``x``'s
+    kernel and the duplication comes back: in the population evaluator, whose candidates share
+    the scenarios' references, each of the four plant-state kernels recomputed the law (314
+    instructions each against 49), and a one-device generation ran at half the speed of one
+    device's share of a sharded one.
     """
-    return tuple(x / unfoldable_one(ref, jnp.asarray(x).dtype) for x in xs)
+    return tuple(x / unfoldable_one(jax.lax.stop_gradient(x), jnp.asarray(x).dtype) for x in xs)
 
 
 def unfoldable_one(ref, dtype):

@@ -180,18 +180,17 @@ def controller_step(design: Design, params: Params, static: Static, state: Contr
     # computed_once: the same numbers, computed once per sample instead of once in every kernel
     # that reads them (XLA's CPU fusion recomputed the law and the checks for each observer
     # state: 795 -> 278 operations per scenario-step, a rollout 2.5-3x faster; _soa.py).
-    # r_last is just an array of the step: the `one` it gives is 1 whatever it holds.
-    (du,) = computed_once(state.r_last, du)
+    (du,) = computed_once(du)
     u_raw = state.u_prev + du
     u = jnp.clip(u_raw, static.u_min, static.u_max)
     du = jnp.where(u == u_raw, du, u - state.u_prev)
     innovation = jnp.where(y_ok, y - state.xhat[-1], jnp.zeros((), u.dtype))
-    u, du, innovation = computed_once(state.r_last, u, du, innovation)
+    u, du, innovation = computed_once(u, du, innovation)
     Ax = matvec(design.A, state.xhat)
     xhat = tuple(Ax[i] + design.B[i, 0] * du + design.K_obs[i] * innovation for i in range(len(state.xhat)))
-    xhat = computed_once(state.r_last, *xhat)
+    xhat = computed_once(*xhat)
     finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in xhat]))
-    (finite,) = computed_once(state.r_last, jnp.where(finite, 1.0, 0.0).astype(u.dtype))  # once, not per state
+    (finite,) = computed_once(jnp.where(finite, 1.0, 0.0).astype(u.dtype))  # once, not per state
     xhat = tuple(jnp.where(finite > 0, a, b) for a, b in zip(xhat, state.xhat))
     status = (jnp.where(y_ok, 0, Y_INVALID) + jnp.where(r_ok, 0, R_INVALID)
               + jnp.where(r_c == r_in, 0, R_CLAMPED) + jnp.where(cut & y_ok, QP_CUT, 0)).astype(jnp.int32)

@@ -159,6 +159,17 @@ def test_loop_profile_smoke():
     assert out["inner_loops"] == []  # n_constrained 1: the clip, no loop inside the scan
 
 
+def test_loop_profile_of_the_population_evaluator():
+    # Not a timing: in the population's program (candidates vmap-ed over scenarios that share their
+    # references) the law is computed once per candidate-scenario-step too. 1601 on jax 0.10.2's CPU
+    # backend when computed_once's `one` came from the reference (XLA turned x / one into
+    # x * (1 / one), and each plant-state kernel recomputed the law); 499 with it from x's bits.
+    out = bench("loop_profile", "--population", 4)
+    assert out["population"] == 4 and out["kernels_per_sample"] >= 1
+    if out["backend"] == "cpu":
+        assert out["ops_per_scenario_step"] < 800, out["ops_per_kernel"]
+
+
 def test_loop_profile_reports_the_qp_search_inside_the_scan():
     out = bench("loop_profile", "--batch", 16, "--steps", 10, "--n-constrained", 3)
     # the QP's run-at-most-once loop, and its search inside it

@@ -342,8 +342,9 @@ def test_a_scenario_gives_the_same_bits_alone_and_in_any_batch(paper_cfg, paper_
 
 
 def test_computed_once_changes_no_bit_of_any_value():
-    """x / one with the opaque one is x, bit for bit, for every class of float (NaN's sign and
-    payload aside, which no caller reads), and one is 1 for every bit pattern of its reference."""
+    """x / one with the opaque one (made from x's own bits) is x, bit for bit, for every class of
+    float and for random bit patterns (NaN's sign and payload aside, which no caller reads), batched
+    or not; its gradient is 1."""
     from ngmpc_jax._soa import computed_once
 
     for dt, it in ((np.float32, np.int32), (np.float64, np.int64)):
@@ -351,18 +352,19 @@ def test_computed_once_changes_no_bit_of_any_value():
         xs = np.array([0.0, -0.0, 1.0, -1.5, info.tiny, info.tiny / 4, -info.tiny / 8, info.max, -info.max,
                        np.inf, -np.inf, 255.0, 1e-30, 3.3e3], dt)
         rng = np.random.default_rng(0)
-        xs = np.concatenate([xs, (rng.standard_normal(500) * 10.0 ** rng.integers(-30, 30, 500)).astype(dt)])
+        xs = np.concatenate([xs, (rng.standard_normal(500) * 10.0 ** rng.integers(-30, 30, 500)).astype(dt),
+                             rng.integers(np.iinfo(it).min, np.iinfo(it).max, 2000, dtype=it).view(dt)])
+        xs = xs[~np.isnan(xs)]
         assert xs.dtype == dt
-        refs = np.concatenate([xs, np.array([np.nan, -np.nan], dt),
-                               rng.integers(np.iinfo(it).min, np.iinfo(it).max, 200, dtype=it).view(dt)])
-        f = jax.jit(jax.vmap(lambda r, x: computed_once(r, x, -x)[0:2]))
-        for r in refs[:50]:
-            a, b = f(np.full_like(xs, r), xs)
-            assert np.asarray(a).tobytes() == xs.tobytes() and np.asarray(b).tobytes() == (-xs).tobytes(), (dt, r)
-        a, _ = f(refs, np.ones_like(refs))
-        assert np.all(np.asarray(a) == 1.0)
-        (n,) = computed_once(dt(1.0), dt(np.nan))
+        f = jax.jit(jax.vmap(lambda x: computed_once(x, -x)))
+        a, b = f(xs)
+        assert np.asarray(a).tobytes() == xs.tobytes() and np.asarray(b).tobytes() == (-xs).tobytes(), dt
+        g = jax.jit(jax.vmap(jax.vmap(lambda x: computed_once(x)[0]), in_axes=(0,)))   # two batch axes
+        assert np.asarray(g(np.stack([xs, xs[::-1]]))).tobytes() == np.stack([xs, xs[::-1]]).tobytes()
+        (n,) = computed_once(dt(np.nan))
         assert np.isnan(n)
+        d = jax.grad(lambda x: 3.0 * computed_once(x * x)[0])(dt(2.0))
+        assert d == 12.0
 
 
 def test_per_device_against_numpy_and_its_errors():
