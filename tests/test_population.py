@@ -234,14 +234,11 @@ def test_a_generation_on_two_host_devices_finishes_and_equals_one_device():
     assert word == "ok" and float(diff) == 0.0 and float(spread) > 1e-6   # distinct candidates, identical numbers
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known defect, docs/scaling.md: the 2-device shard_map evaluator's losses "
-                                       "differ from one device's by up to 5.5e-14 on physics.toml")
 def test_a_generation_on_two_host_devices_equals_one_device_on_the_physics_plant():
-    """The same check on configs/physics.toml: a known defect, kept visible. The evaluator runs as
-    one shard_map program, which XLA compiles differently from the one-device program: 23 of 24
-    losses differed, by up to 5.5e-14 (2026-12-24). sharding.per_device would give one device's
-    bits, at 2.2x the time of a generation (docs/scaling.md). When this passes, remove the mark."""
+    """The same check on configs/physics.toml (stick-slip, delay, noise). When the evaluator ran as
+    one shard_map program, which XLA compiles differently from the one-device program, 23 of 24
+    losses differed here, by up to 5.5e-14, while paper.toml's were equal (2026-12-24). Each
+    device now runs the one-device program on its share (sharding.per_device): equal bits."""
     from .conftest import on_host_devices
 
     code = _TWO_DEVICE_EVALUATION.replace('"configs/paper.toml", ["experiment.distances_mm=[40.0, 80.0, 120.0, 160.0]"]',

@@ -170,16 +170,20 @@ CHUNK = 4   # candidates per vectorised piece of a generation (module of batched
 def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int = CHUNK) -> Callable:
     """``(thetas, data) -> (losses (P,), certified (P,), aux)``: one jitted call for ``P`` candidates.
 
-    The candidates are spread over ``devices`` (default: every device): each device runs its
-    share, the data (the scenario batch) is copied to each once. On this project's 2-core CPU
-    with two host devices a generation of 24 takes half the time it takes on one.
+    The candidates are spread over ``devices`` (default: every device): each device runs the
+    one-device program on its share (:func:`ngmpc_jax.sharding.per_device`), the data (the
+    scenario batch) copied to each. On this project's 2-core CPU with two host devices a
+    generation of 24 takes half the time it takes on one.
 
-    The same numbers on any number of devices: XLA's CPU code gives a candidate's objective
-    bits that depend on how many candidates one vectorised call holds (24 at once against 12 at
-    once differed by 1.9e-12, paper.toml). So every device evaluates its share as a loop
-    (``lax.map``) over pieces of ``chunk`` candidates, ``vmap`` inside each, and a generation is
-    padded with copies of its last candidate to a whole number of pieces per device (cut off
-    afterwards): the pieces, and so the numbers, do not depend on the device count.
+    The same numbers on any number of devices, bit for bit: XLA's CPU code gives a candidate's
+    objective bits that depend on how many candidates one vectorised call holds (24 at once
+    against 12 at once differed by 1.9e-12, paper.toml). So every device evaluates its share as
+    a loop (``lax.map``) over pieces of ``chunk`` candidates, ``vmap`` inside each, and a
+    generation is padded with copies of its last candidate to a whole number of pieces per
+    device (cut off afterwards): the pieces, and so the numbers, do not depend on the device
+    count. It is not one partitioned program (``shard_map``, as until 2026-12-24): XLA compiles
+    that differently from the one-device program, and on ``configs/physics.toml`` 23 of 24 losses
+    differed from one device's by up to 5.5e-14.
 
     On several CPU devices the program is traced inside
     :func:`ngmpc_jax.stability.one_matrix_per_call`, so the objective's eigenvalues come one
@@ -202,30 +206,20 @@ def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int =
 
     devs = list(jax.devices() if devices is None else devices)
     mesh = sharding.batch_mesh(devs)
-    if len(devs) == 1:
-        run = jax.jit(local)
-    else:
-        spec = jax.sharding.PartitionSpec("batch")
-        run = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec, jax.sharding.PartitionSpec()), out_specs=spec,
-                                    check_vma=False))
-    placed = {}
+    run = jax.jit(local)
 
     def call(thetas, data):
         P = int(np.shape(jax.tree.leaves(thetas)[0])[0])
         per = -(-P // len(devs))
         per = -(-per // chunk) * chunk
         thetas = sharding.pad_batch(thetas, per * len(devs) - P)
-        if len(devs) > 1:
-            key = id(data)
-            if key not in placed:   # the batch, replicated once per data object
-                placed.clear()
-                placed[key] = sharding.replicate(data, mesh)
-            thetas, data = sharding.shard_batch(thetas, mesh), placed[key]
-        if len(devs) > 1 and any(d.platform == "cpu" for d in devs):
-            with one_matrix_per_call():   # traced on the first call: the deadlock-free eigenvalues
-                out = run(thetas, data)
-        else:
+        if len(devs) == 1:
             out = run(thetas, data)
+        elif any(d.platform == "cpu" for d in devs):
+            with one_matrix_per_call():   # traced on the first call: the deadlock-free eigenvalues
+                out = sharding.per_device(run, mesh, thetas, data)
+        else:
+            out = sharding.per_device(run, mesh, thetas, data)
         return jax.tree.map(lambda a: a[:P], out)
 
     return call
