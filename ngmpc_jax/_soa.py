@@ -66,8 +66,27 @@ def computed_once(*xs) -> tuple:
     the scenarios' references, each of the four plant-state kernels recomputed the law (314
     instructions each against 49), and a one-device generation ran at half the speed of one
     device's share of a sharded one.
+
+    The tangent is ``dx / one``, its ``one`` made from the *result*'s bits (:func:`_once_jvp`):
+    differentiated as a plain division, the reverse pass keeps ``one(x)`` for the transpose, and
+    the rematerialised block's kernel that stores it recomputed ``x``'s whole chain (the
+    tuner's reverse pass: 1150 operations per step in that block, against 975 with the result's).
     """
-    return tuple(x / unfoldable_one(jax.lax.stop_gradient(x), jnp.asarray(x).dtype) for x in xs)
+    return tuple(_once(jnp.asarray(x)) for x in xs)
+
+
+@jax.custom_jvp
+def _once(x):
+    return x / unfoldable_one(x, x.dtype)
+
+
+@_once.defjvp
+def _once_jvp(primals, tangents):
+    """``(x, dx)``, each computed once: ``dx`` is divided by a ``one`` of the result ``y``, which
+    its own division kernel has computed already, so the stored residual costs a few operations."""
+    (x,), (dx,) = primals, tangents
+    y = _once(x)
+    return y, dx / unfoldable_one(y, y.dtype)
 
 
 def unfoldable_one(ref, dtype):
