@@ -212,6 +212,9 @@ th = prob.theta0()
 X = unflatten(np.tile(flatten(th), (24, 1)) + 0.05 * np.random.default_rng(0).standard_normal((24, 8)), th)
 two = np.asarray(batched_loss(prob.loss, prob.certified)(X, prob.data())[0])
 one = np.asarray(batched_loss(prob.loss, prob.certified, devices=jax.devices()[:1])(X, prob.data())[0])
+second = batched_loss(prob.loss, prob.certified, devices=jax.devices()[1:])(X, prob.data())[0]
+assert second.devices() == {jax.devices()[1]}, second.devices()   # run on the device asked for
+assert np.array_equal(np.asarray(second), one)
 print("ok", float(np.max(np.abs(two - one))), float(np.ptp(two)))
 """
 

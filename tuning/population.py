@@ -213,8 +213,8 @@ def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int =
         per = -(-P // len(devs))
         per = -(-per // chunk) * chunk
         thetas = sharding.pad_batch(thetas, per * len(devs) - P)
-        if len(devs) == 1:
-            out = run(thetas, data)
+        if len(devs) == 1:   # on that device, not wherever the inputs happen to be
+            out = run(*jax.device_put((thetas, data), devs[0]))
         elif any(d.platform == "cpu" for d in devs):
             with one_matrix_per_call():   # traced on the first call: the deadlock-free eigenvalues
                 out = sharding.per_device(run, mesh, thetas, data)
