@@ -148,7 +148,9 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     under :data:`MIN_SHARD` scenarios a device in a one-process run) share the scenario axis;
     the numbers do not depend on how many there are. In a multi-process run (:mod:`ngmpc_jax.distributed`)
     every process calls this with the same arguments and gets the whole result, gathered from
-    every process's devices (arrays on its own first device, safe to convert to NumPy).
+    every process's devices (arrays on its own first device, safe to convert to NumPy). In one
+    process the result is sharded over the devices where the batch splits into their equal,
+    whole-vector shares (:func:`padding` adds none), and otherwise on the first device.
 
     ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with displaced
     poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)`` leaves;
@@ -192,6 +194,12 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         out = sharding.per_device(lambda b, s: run(*({**b, **s}[k] for k in _ARGS)), mesh, batched, shared)
     if not local and sharding.spans_processes(mesh):  # several processes: every one gets every scenario
         out = sharding.gather(out, mesh)
+    elif not local and n_pad:
+        # B rows cannot be split evenly over the devices: the result goes to the mesh's first device
+        # (as in a one-device run). Cut in place, it came back replicated on every device, by an
+        # all-gather: twice the memory on 2 devices, and a rollout with trajectories of B 8001 x
+        # 2000 samples took 0.26 s against 0.09 s at B 8000 (2 host devices, 2026-12-24)
+        out = jax.device_put(out, mesh.devices.flat[0])
     out = jax.tree.map(lambda x: x[:B], out) if n_pad else out
     if loop.profile:  # (B, S) metrics of the profile's steps, as (B * S,) rows: scenario-major, like distances
         flat = lambda t: jax.tree.map(lambda x: x.reshape(-1), t)  # noqa: E731

@@ -203,8 +203,15 @@ def test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant():
     code = """
 import jax, jax.numpy as jnp, numpy as np
 import ngmpc_jax as ng
+from ngmpc_jax import sharding
 from ngmpc_jax.scenarios import draw_scenarios, perturbation_arrays, perturbation_static, simulated_plant
 assert len(jax.devices()) == 2
+meshes = []
+real = sharding.per_device
+def counted(fn, mesh, batched, shared):
+    meshes.append(mesh.size)
+    return real(fn, mesh, batched, shared)
+sharding.per_device = counted
 cfg = ng.load_config(%r, ["mpc.n_constrained=3"])
 loop = ng.LoopSpec.from_config(cfg, "ng-cmpc", dtype="float32", smooth=False)
 loop = loop.replace(profile=((0, 50.0), (300, 150.0), (600, 30.0)), steps=900, trajectories=True)
@@ -214,7 +221,9 @@ runs = [ng.rollout(loop, loop.controller.params(cfg), jnp.zeros(B), simulated_pl
                    ng.plant_from_config(cfg.plant), perturbation=perturbation_arrays(scen, 0),
                    perturbation_static=perturbation_static(cfg, scen), devices=d)
         for d in (jax.devices()[:1], jax.devices())]
-assert len(runs[1].us.sharding.device_set) == 2, runs[1].us.sharding
+assert meshes == [2], meshes   # the second run was split over both devices
+# B 150 does not split evenly into whole vectors: the padded result is cut on the first device
+assert runs[1].us.sharding.device_set == {jax.devices()[0]} and runs[1].us.shape == runs[0].us.shape, runs[1].us.sharding
 assert np.ptp(np.asarray(runs[0].us)) > 100
 for a, b in zip(jax.tree.leaves(runs[0]), jax.tree.leaves(runs[1])):
     assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True), int(np.sum(np.asarray(a) != np.asarray(b)))
