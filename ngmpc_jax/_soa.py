@@ -56,7 +56,8 @@ def computed_once(*xs) -> tuple:
     its own whose result the consumers read. So each ``x`` is divided by a ``one`` that is 1 at
     run time but that XLA cannot fold: ``(bits(x) | 1) & 1``, 1 for every bit pattern of
     ``x``. ``x / 1`` is exact in IEEE 754 for every ``x`` (NaN, infinities and -0 included),
-    so the numbers do not change; gradients pass through unchanged (``d(x / 1) = dx``).
+    so the numbers do not change in compiled code (eager XLA flushes subnormals, with or without
+    it); it also stops XLA's algebraic rewrites across it (``x / 3 * 3`` is not folded to ``x``); gradients pass through unchanged (``d(x / 1) = dx``).
     Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
 
     The ``one`` is made from ``x``'s own bits, so it has ``x``'s shape under any ``vmap``. Made
@@ -72,7 +73,11 @@ def computed_once(*xs) -> tuple:
     the rematerialised block's kernel that stores it recomputed ``x``'s whole chain (the
     tuner's reverse pass: 1150 operations per step in that block, against 975 with the result's).
     """
-    return tuple(_once(jnp.asarray(x)) for x in xs)
+    xs = tuple(jnp.asarray(x) for x in xs)
+    for x in xs:
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise TypeError(f"computed_once takes floating-point arrays, not {x.dtype}")
+    return tuple(_once(x) for x in xs)
 
 
 @jax.custom_jvp

@@ -150,7 +150,9 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     every process calls this with the same arguments and gets the whole result, gathered from
     every process's devices (arrays on its own first device, safe to convert to NumPy). In one
     process the result is sharded over the devices where the batch splits into their equal,
-    whole-vector shares (:func:`padding` adds none), and otherwise on the first device.
+    whole-vector shares (:func:`padding` adds none), and otherwise on the first device (the one
+    device, with one device): results of two sizes may sit on different devices, so convert
+    them (``np.asarray``) or ``jax.device_put`` them before arithmetic between them.
 
     ``plant`` may carry a leading batch axis (one plant per scenario, e.g. with displaced
     poles), or be a :class:`~ngmpc_jax.physics.PhysicsPlant` (scalar or ``(B,)`` leaves;
@@ -188,6 +190,8 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
     run = functools.partial(rollout_jit, loop=loop, pstatic=perturbation_static)
     if local:
         args = {**batched, **shared}
+        if devices is not None and n_dev == 1 and not _is_tracer(distances_mm, params):
+            args = jax.device_put(args, devices[0])   # on the device asked for, not the default one
         out = run(*(args[k] for k in _ARGS))
     else:
         mesh = sharding.batch_mesh(devices)

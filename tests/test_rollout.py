@@ -406,7 +406,24 @@ for b, g, word in bad:
         assert word in str(e) and "\\n" not in str(e), str(e)
     else:
         raise AssertionError(word)
+# rollout: one device asked for is the one it runs on; a padded 2-device batch is cut on the first
+import ngmpc_jax as ng
+cfg = ng.load_config("configs/paper.toml")
+loop = ng.LoopSpec.from_config(cfg, "ng-cmpc", steps=40, smooth=False)
+args = (loop, ng.params_from_config(cfg), np.linspace(10.0, 150.0, 150), ng.plant_from_config(cfg.plant))
+one = ng.rollout(*args, devices=jax.devices()[1:]).metrics.overshoot_pct
+assert one.devices() == {jax.devices()[1]}, one.devices()
+two = ng.rollout(*args, devices=jax.devices()[::-1]).metrics.overshoot_pct
+assert two.devices() == {jax.devices()[1]} and np.array_equal(np.asarray(one), np.asarray(two)), two.devices()
 print("ok")
 """
     p = on_host_devices(code)
     assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
+
+
+def test_computed_once_refuses_integers_and_booleans():
+    from ngmpc_jax._soa import computed_once
+
+    for bad in (np.int32(3), np.arange(3), np.array([True, False])):
+        with pytest.raises(TypeError, match="floating-point"):
+            computed_once(bad)
