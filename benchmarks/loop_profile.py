@@ -38,8 +38,13 @@ _WHILE_BODY = re.compile(r"while\(.*?body=%?([\w.\-]+)")
 _NOT_WORK = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
 
 
+def _computations(hlo: str) -> dict:
+    """``{name: body text}`` of every computation in an HLO text dump."""
+    return {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
+
+
 def scan_body_stats(hlo: str) -> dict:
-    comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
+    comps = _computations(hlo)
     bodies = [m.group(1) for m in _WHILE_BODY.finditer(hlo)]
     # the scan: the while body holding the most loops, at any depth, and among those the largest
     body = max(bodies, key=lambda b: (len(_nested(comps, b)), len(comps.get(b, ""))))
@@ -53,7 +58,7 @@ def scan_body_stats(hlo: str) -> dict:
 
 def innermost_body_stats(hlo: str) -> dict:
     """:func:`_body_stats` of the while body without loops inside that holds the most work."""
-    comps = {m.group(1).lstrip("%"): m.group(2) for m in re.finditer(r"\n(%?[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S)}
+    comps = _computations(hlo)
     leaves = [b for b in _WHILE_BODY.findall(hlo) if not _WHILE_BODY.search(comps.get(b, ""))]
     stats = [_body_stats(comps, b) for b in leaves]
     out = max(stats, key=lambda x: x["ops_per_scenario_step"])
@@ -137,7 +142,8 @@ def _population(cfg, P: int, tmp: Path) -> dict:
     prob = make_problem(cfg)
     data, theta0 = prob.data(), prob.theta0()
     rng = np.random.default_rng(0)
-    X = population.flatten(theta0)[None, :] + 0.1 * rng.standard_normal((P, population.flatten(theta0).size))
+    x0 = population.flatten(theta0)
+    X = x0[None, :] + 0.1 * rng.standard_normal((P, x0.size))
     run = population.batched_loss(prob.loss, prob.certified, devices=jax.devices()[:1])
     jax.block_until_ready(run(population.unflatten(X, theta0), data))
     files = sorted(tmp.glob("*jit_local*after_optimizations.txt"), key=lambda p: p.stat().st_size)

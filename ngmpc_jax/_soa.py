@@ -57,7 +57,8 @@ def computed_once(*xs) -> tuple:
     run time but that XLA cannot fold: ``(bits(x) | 1) & 1``, 1 for every bit pattern of
     ``x``. ``x / 1`` is exact in IEEE 754 for every ``x`` (NaN, infinities and -0 included),
     so the numbers do not change in compiled code (eager XLA flushes subnormals, with or without
-    it); it also stops XLA's algebraic rewrites across it (``x / 3 * 3`` is not folded to ``x``); gradients pass through unchanged (``d(x / 1) = dx``).
+    it); it also stops XLA's algebraic rewrites across it (``x / 3 * 3`` is not folded to
+    ``x``); gradients pass through unchanged (``d(x / 1) = dx``).
     Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
 
     The ``one`` is made from ``x``'s own bits, so it has ``x``'s shape under any ``vmap``. Made

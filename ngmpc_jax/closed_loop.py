@@ -198,13 +198,7 @@ def rollout(loop: LoopSpec, params, distances_mm, plant, design_plant=None, *,
         out = sharding.per_device(lambda b, s: run(*({**b, **s}[k] for k in _ARGS)), mesh, batched, shared)
     if not local and sharding.spans_processes(mesh):  # several processes: every one gets every scenario
         out = sharding.gather(out, mesh)
-    elif not local and n_pad:
-        # B rows cannot be split evenly over the devices: the result goes to the mesh's first device
-        # (as in a one-device run). Cut in place, it came back replicated on every device, by an
-        # all-gather: twice the memory on 2 devices, and a rollout with trajectories of B 8001 x
-        # 2000 samples took 0.26 s against 0.09 s at B 8000 (2 host devices, 2026-12-24)
-        out = jax.device_put(out, mesh.devices.flat[0])
-    out = jax.tree.map(lambda x: x[:B], out) if n_pad else out
+    out = sharding.first_rows(out, B) if n_pad else out   # a sharded result is cut on the first device
     if loop.profile:  # (B, S) metrics of the profile's steps, as (B * S,) rows: scenario-major, like distances
         flat = lambda t: jax.tree.map(lambda x: x.reshape(-1), t)  # noqa: E731
         out = out._replace(metrics=flat(out.metrics), smooth=flat(out.smooth))

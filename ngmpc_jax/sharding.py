@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "per_device", "spans_processes", "gather"]
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "replicate", "per_device", "first_rows", "spans_processes",
+           "gather"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -102,6 +103,24 @@ def per_device(fn, mesh: Mesh, batched, shared):
     glob = [jax.make_array_from_single_device_arrays((x[0].shape[0] * n,) + x[0].shape[1:], split, list(x))
             for x in zip(*leaves)]
     return jax.tree.unflatten(trees[0], glob)
+
+
+def first_rows(tree, n: int):
+    """The first ``n`` rows of every leaf of ``tree`` (the padding of :func:`pad_batch` cut off).
+
+    A leaf sharded over several devices (:func:`per_device`'s output) goes whole to the first
+    device of its mesh and is cut there, as in a one-device run: ``n`` rows need not split evenly
+    over the devices, and cut in place XLA returned the leaf replicated on every device, through an
+    all-gather (twice the memory on 2 devices; a rollout with trajectories of B 8001 x 2000
+    samples took 0.26 s against 0.09 s at B 8000, 2026-12-24). Leaves on one device, and tracers,
+    are cut where they are.
+    """
+    def cut(x):
+        if not isinstance(x, jax.core.Tracer) and len(x.sharding.device_set) > 1:
+            x = jax.device_put(x, x.sharding.mesh.devices.flat[0])
+        return x[:n]
+
+    return jax.tree.map(cut, tree)
 
 
 @functools.partial(jax.jit, static_argnums=1)

@@ -220,9 +220,7 @@ def batched_loss(loss: Callable, certified: Callable, devices=None, chunk: int =
                 out = sharding.per_device(run, mesh, thetas, data)
         else:
             out = sharding.per_device(run, mesh, thetas, data)
-        if len(devs) > 1:   # cut on the first device: cut in place, the result came back replicated
-            out = jax.device_put(out, devs[0])
-        return jax.tree.map(lambda a: a[:P], out)
+        return sharding.first_rows(out, P)   # several devices' output is cut on the first
 
     return call
 
