@@ -11,7 +11,9 @@ to compare with the ~80 operations of the C loop's body (``benchmarks/c_loop.py`
 instruction that several kernels recompute is counted once per kernel: that duplication
 is what the count is for. ``inner_loops`` gives the same per pass of each loop inside the
 scanned body, at any depth (with ``--n-constrained`` above 1: the QP's run-at-most-once loop,
-depth 1, and its search, depth 2), which run only at the samples where some scenario needs them.
+depth 1, and its search, depth 2; where the QP enumerates its active sets, ``n_constrained`` 2
+or 3, the loop for the instances the enumeration leaves is depth 2 and the search depth 3),
+which run only at the samples where some scenario needs them.
 
 ``--population P`` profiles the population evaluator's program instead
 (:func:`tuning.population.batched_loss` on one device, a generation of ``P`` candidates on the

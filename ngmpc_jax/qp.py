@@ -19,6 +19,10 @@ Problem at each sample (``eta`` has ``N`` entries, ``m = n_constrained``)::
     modified Gram-Schmidt over the ``N`` active slots. Samples whose unconstrained
     optimum is feasible (most) run no iteration.
 
+    With at most 27 active sets (``n_constrained`` 2 or 3 without rate limits) and no
+    ``mpc.qp_iterations``, the rollout tests them all instead (:mod:`ngmpc_jax.qp_enum`) and
+    searches only for the instances that leaves; the optimum is unique, so both give it.
+
 Exactness and gradients
     The returned ``z`` is the projection of ``z_u`` onto the affine hull of the final
     active set, recomputed from the data (polished), so it does not carry the search's
@@ -44,6 +48,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from . import dual_qp, sharding
+from .qp_enum import enum_data, enumerate_active_set, enumerates
 from ._soa import dot, matvec, unfoldable_one
 
 __all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "CHUNK", "SearchState",
@@ -65,6 +70,7 @@ class QPData(NamedTuple):
     Ghat: object
     nu: object
     c: object
+    enum: object = None   # qp_enum.EnumData, or None where the rollout runs the search (qp_enum.enumerates)
 
 
 def qp_data(Omega, Psi, L0, M, Mdu, static) -> QPData:
@@ -79,7 +85,9 @@ def qp_data(Omega, Psi, L0, M, Mdu, static) -> QPData:
     live = nu2 > jnp.finfo(A.dtype).tiny
     nu_safe = jnp.sqrt(jnp.where(live, nu2, 1.0))
     Ghat = jnp.where(live[:, None], A / nu_safe[:, None], 0.0)
-    return QPData(G, T, Kz, Ghat, jnp.where(live, nu_safe, 0.0), T.T @ L0)
+    P = G.shape[0]
+    return QPData(G, T, Kz, Ghat, jnp.where(live, nu_safe, 0.0), T.T @ L0,
+                  enum_data(Ghat) if enumerates(P, N, static) else None)
 
 
 def n_rows(static) -> int:
@@ -355,6 +363,26 @@ def _polish(qd: QPData, z_u, l, h, slots):
     return z_u - _combine(jnp.stack([_dot(Q[i], z_u) for i in range(N)]), Q) + _combine(y, Q)
 
 
+def _active_slots(qd: QPData, z_u, l, h, max_iter: int):
+    """``(slots, status)`` of the optimum's active set: enumerated where :func:`enumerates`, with
+    the search for the instances the enumeration leaves (run only if some instance of the batch
+    needs it); else the search's."""
+    if qd.enum is None:
+        s = _search(qd, z_u, l, h, max_iter)
+        return s.slots, s.status
+
+    slots, found = enumerate_active_set(qd, z_u, l, h)
+
+    def body(c):
+        # z_u read through the carry, times a one XLA cannot fold, or XLA hoists the search
+        s = _search(qd, c[3] * unfoldable_one(c[2], z_u.dtype), l, h, max_iter)
+        return jnp.zeros((), bool), s.slots, s.status, c[3]
+
+    init = (~found, slots, jnp.ones((), jnp.int32), z_u)
+    _, slots, status, _ = jax.lax.while_loop(lambda c: c[0], body, init)
+    return slots, status
+
+
 def _feasible(qd: QPData, z_u, l, h):
     """True if ``z_u`` violates no valid constraint beyond its tolerance: the search's first
     test (:func:`_violations` at ``z = z_u``), row by row on scalars, so that under ``vmap``
@@ -392,13 +420,14 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
     The search and the projection run inside a loop that runs at most once, and only if
     ``z_u`` is infeasible: under ``vmap`` its predicate is "some scenario is", so at the samples
     where every scenario's unconstrained optimum is feasible (most) none of the search's setup
-    runs either. The body reads ``z_u`` through the carry (times a one XLA cannot fold), or XLA
-    hoists the search out of the loop and runs it at every sample.
+    runs either. The body reads ``z_u``, ``l`` and ``h`` through the carry (times a one XLA
+    cannot fold), or XLA hoists what they alone feed out of the loop, to run at every sample.
     """
     def body(c):
-        zi = z_u * unfoldable_one(c[1][0], z_u.dtype)
-        s = _search(qd, zi, l, h, max_iter)
-        return jnp.zeros((), bool), _polish(qd, zi, l, h, s.slots), s.status.astype(z_u.dtype)
+        one = unfoldable_one(c[1][0], z_u.dtype)
+        zi, li, hi = z_u * one, l * one, h * one   # l, h too: their bounds' arithmetic stays in here
+        slots, status = _active_slots(qd, zi, li, hi, max_iter)
+        return jnp.zeros((), bool), _polish(qd, zi, li, hi, slots), status.astype(z_u.dtype)
 
     init = (~_feasible(qd, z_u, l, h), z_u, jnp.ones((), z_u.dtype))
     _, z, status = jax.lax.while_loop(lambda c: c[0], body, init)
@@ -407,10 +436,10 @@ def _z(qd: QPData, z_u, l, h, max_iter: int):
 
 @_z.defjvp
 def _z_jvp(max_iter, primals, tangents):
-    s = _search(*map(jax.lax.stop_gradient, primals), max_iter)
-    z, dz = jax.jvp(lambda *a: _polish(*a, s.slots), primals, tangents)
-    status = s.status.astype(z.dtype)
-    return (z, status), (jnp.where(s.done, dz, jnp.zeros_like(dz)), jnp.zeros_like(status))
+    slots, st = _active_slots(*map(jax.lax.stop_gradient, primals), max_iter)
+    z, dz = jax.jvp(lambda *a: _polish(*a, slots), primals, tangents)
+    status = st.astype(z.dtype)
+    return (z, status), (jnp.where(st == 1, dz, jnp.zeros_like(dz)), jnp.zeros_like(status))
 
 
 def solve(qd: QPData, z_u, l, h, max_iter: int):

@@ -172,10 +172,15 @@ def test_loop_profile_of_the_population_evaluator():
 
 def test_loop_profile_reports_the_qp_search_inside_the_scan():
     out = bench("loop_profile", "--batch", 16, "--steps", 10, "--n-constrained", 3)
-    # the QP's run-at-most-once loop, and its search inside it
-    assert out["n_constrained"] == 3 and [x["depth"] for x in out["inner_loops"]] == [1, 2], out["inner_loops"]
+    # the QP's run-at-most-once loop (the enumeration of its 27 active sets), the loop that runs the
+    # search for the instances the enumeration leaves, and the search
+    assert out["n_constrained"] == 3 and [x["depth"] for x in out["inner_loops"]] == [1, 2, 3], out["inner_loops"]
     assert all(x["kernels_per_sample"] >= 1 and x["ops_per_scenario_step"] >= x["kernels_per_sample"]
                for x in out["inner_loops"])
+    if out["backend"] == "cpu":
+        # What runs at every sample: 502 on jax 0.10.2's CPU backend; 634 when XLA hoisted the
+        # bounds' arithmetic out of the run-at-most-once loop (868 with the enumeration's bounds too).
+        assert out["ops_per_scenario_step"] < 600, out["ops_per_kernel"]
 
 
 def test_numpy_loop_benchmark_smoke():

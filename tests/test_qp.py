@@ -4,6 +4,7 @@ KKT conditions, gradients, the safeguard, and the real-time controller against t
 
 import concurrent.futures
 import ctypes
+import dataclasses
 import functools
 import json
 import multiprocessing
@@ -21,7 +22,7 @@ from hypothesis import given, settings
 from jax.test_util import check_grads
 
 import ngmpc_jax as ng
-from ngmpc_jax import codegen, dual_qp, qp
+from ngmpc_jax import codegen, dual_qp, qp, qp_enum
 from ngmpc_jax._soa import matvec
 from ngmpc_jax.programs import mappings as _mappings
 from ngmpc_jax.realtime import PIQP_SETTINGS, RealtimeController, simulate_plant_loop, valve_duties
@@ -149,7 +150,8 @@ def _check(static, d, xs, u_prev, eta, status, l, h, idx=None):
 _slow = pytest.mark.slow
 SHAPES = [(3, 7, None), pytest.param(3, 20, None, marks=_slow), (3, 8, (-40.0, 60.0)),
           pytest.param(2, 20, (-25.0, 90.0), marks=_slow), pytest.param(4, 6, None, marks=_slow),
-          pytest.param(5, 7, None, marks=_slow), (3, 1, None), (2, 2, (-10.0, 10.0))]
+          pytest.param(5, 7, None, marks=_slow), (3, 1, None), (2, 2, (-10.0, 10.0)), (3, 3, None),
+          pytest.param(4, 3, None, marks=_slow), pytest.param(2, 3, None, marks=_slow)]
 
 
 @pytest.mark.parametrize("N,m,rates", SHAPES)
@@ -349,6 +351,48 @@ def test_the_same_answer_at_every_batch_size(stride):
     P = qd0.nu.shape[1]
     z0, s0 = qp.solve_batch(qd0, np.zeros((0, 3)), np.zeros((0, P)), np.zeros((0, P)), 10)
     assert z0.shape == (0, 3) and s0.status.shape == (0,) and s0.slots.shape == (0, 3)
+
+
+@pytest.mark.parametrize("N, m, rates", [(3, 3, None), (2, 3, None), (4, 3, None), (3, 2, None), (2, 2, (-10.0, 10.0))])
+def test_the_enumerated_active_set_is_the_searchs(N, m, rates):
+    """Where the rollout enumerates the active sets (``qp.enumerates``: 27 or fewer), it finds one
+    on hostile instances (a quarter with u(k-1) at a limit, so rows through the origin; alpha
+    below 0.05 for half, so nearly parallel rows) and its polished optimum is the search's to
+    1e-9 of the instance's scale; with every subset marked unusable, the fallback search gives
+    the search's active set and status exactly."""
+    static = _static(N, m, *(rates or (None, None)))
+    assert qp_enum.enumerates(qp.n_rows(static), N, static)
+    assert not qp_enum.enumerates(qp.n_rows(static), N, dataclasses.replace(static, qp_iterations=5))
+    rng = np.random.default_rng(10 * N + m)
+    d, xs, u_prev = _hostile(rng, 600, static)
+    u_prev[::4] = static.u_max
+    u_prev[1::8] = static.u_min
+    l, h = _bounds(static, u_prev)
+    z_u = jnp.asarray(-_np_mv(d.qp.Kz, xs))
+    it = qp.default_iterations(static)
+
+    def both(qd, z, l, h):
+        sl, found = qp_enum.enumerate_active_set(qd, z, l, h)
+        s = qp._search(qd, z, l, h, it)
+        fb, fst = qp._active_slots(qd._replace(enum=qd.enum._replace(ok=tuple(
+            None if o is None else jnp.zeros_like(o) for o in qd.enum.ok))), z, l, h, it)
+        return found, qp._polish(qd, z, l, h, sl), qp._polish(qd, z, l, h, s.slots), s.slots, s.status, fb, fst
+
+    found, z_e, z_s, s_slots, s_status, fb, fst = (np.asarray(a) for a in jax.jit(jax.vmap(both))(
+        d.qp, z_u, jnp.asarray(l), jnp.asarray(h)))
+    assert (s_status == 1).all()
+    assert found.mean() >= 0.99, found.mean()
+    scale = 1.0 + np.max(np.abs(np.asarray(z_u)), axis=1)
+    err = np.max(np.abs(z_e - z_s), axis=1) / scale
+    assert np.max(err[found]) < 1e-9, (np.max(err[found]), np.argmax(np.where(found, err, 0)))
+    assert np.array_equal(fb, s_slots) and np.array_equal(fst, s_status)
+    # against the independent brute force, through the rollout's path (qp.solve polishes the enumerated
+    # set), on the instances with u(k-1) inside its limits: at a limit the optimum is the origin, z is
+    # round-off (1e-12 at states of 1e4) and the cost's gap relative to 1 reaches 1e-7 for the search too
+    eta, _, status, _, l2, h2 = _solve(static, d, xs, u_prev)
+    inside = np.nonzero(np.abs(u_prev) < static.u_max)[0]
+    bad = _check(static, d, xs, u_prev, eta, status, l2, h2, idx=inside)
+    assert not bad, f"{len(bad)} of {len(inside)} instances off (index, violation, gap, status): {bad[:5]}"
 
 
 @pytest.mark.parametrize("N, m, rates", [(3, 5, False), (3, 9, True), (2, 20, True)])
