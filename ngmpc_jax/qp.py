@@ -19,7 +19,7 @@ Problem at each sample (``eta`` has ``N`` entries, ``m = n_constrained``)::
     modified Gram-Schmidt over the ``N`` active slots. Samples whose unconstrained
     optimum is feasible (most) run no iteration.
 
-    With at most 27 active sets (``n_constrained`` 2 or 3 without rate limits) and no
+    With at most 32 active sets (``n_constrained`` 2 or 3 without rate limits: 27 or fewer) and no
     ``mpc.qp_iterations``, the rollout tests them all instead (:mod:`ngmpc_jax.qp_enum`) and
     searches only for the instances that leaves; the optimum is unique, so both give it.
 
@@ -443,10 +443,9 @@ def _z_jvp(max_iter, primals, tangents):
 
 
 def solve(qd: QPData, z_u, l, h, max_iter: int):
-    """Constrained optimum ``z`` (differentiable) and the search's final state (no gradient).
-
-    ``eta = T z``; the multipliers of the normalised constraints are in ``state.u``.
-    """
+    """Constrained optimum ``z`` (differentiable; the rollout's, enumerated where it is) and the
+    search's final state (no gradient), whose multipliers of the normalised constraints are in
+    ``state.u``. ``eta = T z``."""
     z, _ = _z(qd, z_u, l, h, max_iter)
     s = _search(*map(jax.lax.stop_gradient, (qd, z_u, l, h)), max_iter)
     return z, s

@@ -1,6 +1,6 @@
-"""The QP's active set by enumeration, where there are few: the rollout's path for
-``n_constrained`` 2 or 3 without rate limits (:mod:`ngmpc_jax.qp` runs the search elsewhere,
-and for the instances this leaves).
+"""The QP's active set by enumeration, where there are few (:data:`ENUM_MAX_SETS`): the
+rollout's path for ``n_constrained`` 2 or 3 without rate limits, among others
+(:mod:`ngmpc_jax.qp` runs the search elsewhere, and for the instances this leaves).
 
 The problem is :mod:`ngmpc_jax.qp`'s projection form: ``z`` the projection of ``z_u`` onto
 ``l / nu <= Ghat z <= h / nu`` (``P`` rows). Its optimum is unique; its active set is one of at
@@ -37,9 +37,11 @@ class EnumData(NamedTuple):
 
 ENUM_MAX_SETS = 32
 """Active sets (rows times sides) up to which the rollout enumerates them instead of searching:
-27 for ``n_constrained = 3`` without rate limits at ``N >= 3``, 9 for 2. Above it (rate limits,
-longer constrained horizons) and wherever ``mpc.qp_iterations`` is set (the real-time loop's
-cut-off must then be reproduced), the rollout runs the search."""
+27 for ``n_constrained = 3`` without rate limits at ``N >= 3`` (19 at N 2, 7 at N 1), 9 for 2;
+27 for ``n_constrained = 2`` with rate limits (3 rows) at ``N >= 3``; at ``N = 1``, up to 15
+rows. Above it (rate limits with ``n_constrained >= 3``, longer constrained horizons) and
+wherever ``mpc.qp_iterations`` is set (the real-time loop's cut-off must then be reproduced),
+the rollout runs the search."""
 
 ENUM_PIVOT = 1e-6
 """Smallest Cholesky pivot of a row subset's Gram matrix (unit rows) that the enumeration projects
@@ -68,7 +70,7 @@ def enum_data(Ghat) -> EnumData:
     Kinv, C, ok = [], [], []
     for S in _row_subsets(P, N):
         q = len(S)
-        if q == 0:   # the empty set: nothing to store (None leaves no zero-size or scalar leaf in the design)
+        if q == 0:   # the empty set: nothing to store (None adds no zero-size leaf to the design)
             Kinv.append(None)
             C.append(None)
             ok.append(None)
@@ -87,7 +89,8 @@ def enum_data(Ghat) -> EnumData:
 
 def enumerate_active_set(qd, z_u, l, h):
     """``(slots, found)``: the active set of the optimum, found by testing every active set of
-    :func:`_active_sets` for the KKT conditions, in the order smallest first.
+    :func:`_active_sets` for the KKT conditions (of those that pass, the one whose violation of
+    the other rows is least; ties to the smallest).
 
     For rows ``S`` at sides ``sigma``: the projection of ``z_u`` onto their hull moves the rows'
     values ``g = Ghat z_u`` by ``delta = c_S - g_S`` on ``S`` and by ``C_S delta`` elsewhere, and
@@ -122,14 +125,16 @@ def enumerate_active_set(qd, z_u, l, h):
             b0 = jnp.where(fin, raw, 0.0)
             bound[i, side] = (b0 / nun, live & fin, dual_qp.TOL_FACTOR * eps * (nu * mag[i] + jnp.abs(b0)))
 
-    def violates(j, gj):
-        out = jnp.zeros((), bool)
+    def check(j, gj, ok, worst):
+        """``ok`` and the largest violation in counts so far, with row ``j`` at value ``gj``."""
         for side in (1, -1):
             b, valid, tau = bound[j, side]
-            out = out | (valid & (qd.nu[j] * (side * (gj - b)) > tau))
-        return out
+            v = qd.nu[j] * (side * (gj - b))
+            ok = ok & ~(valid & (v > tau))
+            worst = jnp.where(valid & (v > worst), v, worst)   # NaN: ignored, as by the test above
+        return ok, worst
 
-    oks, slots = [], []
+    oks, worsts, slots = [], [], []
     for si, S, sides in _active_sets(P, N):
         ok = jnp.ones((), bool) if E.ok[si] is None else E.ok[si] > 0
         delta = []
@@ -143,20 +148,28 @@ def enumerate_active_set(qd, z_u, l, h):
             for b_ in range(1, q):
                 kd = kd + E.Kinv[si][a, b_] * delta[b_]
             ok = ok & (sides[a] * kd <= 0)
+        worst = jnp.zeros((), dt)
         for t, j in enumerate(j for j in range(P) if j not in S):
             gj = g[j]
             for a in range(q):
                 gj = gj + E.C[si][t, a] * delta[a]
-            ok = ok & ~violates(j, gj)
+            ok, worst = check(j, gj, ok, worst)
         oks.append(ok)
+        worsts.append(worst)
         slots.append([r if side > 0 else r + P for r, side in zip(S, sides)] + [-1] * (N - q))
-    # The first set that passes, as its rank from the end (0: none) in a float: a max over the
-    # sets (no chain from set to set), computed once (every slot and the caller read it; without
-    # it XLA's fusion recomputed the whole enumeration in each of their kernels, 8x slower).
+    # Of the sets that pass, the first of those that violate the other rows least: sets within
+    # the tolerance of each other (nearly parallel rows; two rows of nearly equal norm at N = 1
+    # in float32 gave 0.2 counts for the first that passed) come out as the search's, which adds
+    # the most violated row. The choice is a rank from the end (0: none) in a float, a max over
+    # the sets (no chain from set to set), computed once: every slot and the caller read it, and
+    # without that XLA's fusion recomputed the whole enumeration in each of their kernels (8x slower).
     n = len(oks)
+    best = jnp.asarray(jnp.inf, dt)
+    for ok, worst in zip(oks, worsts):
+        best = jnp.where(ok & (worst < best), worst, best)
     rank = jnp.zeros((), dt)
-    for a, ok in enumerate(oks):
-        rank = jnp.maximum(rank, jnp.where(ok, jnp.asarray(n - a, dt), jnp.zeros((), dt)))
+    for a, (ok, worst) in enumerate(zip(oks, worsts)):
+        rank = jnp.maximum(rank, jnp.where(ok & (worst <= best), jnp.asarray(n - a, dt), jnp.zeros((), dt)))
     (rank,) = computed_once(rank)
     out = []
     for i in range(N):

@@ -353,7 +353,8 @@ def test_the_same_answer_at_every_batch_size(stride):
     assert z0.shape == (0, 3) and s0.status.shape == (0,) and s0.slots.shape == (0, 3)
 
 
-@pytest.mark.parametrize("N, m, rates", [(3, 3, None), (2, 3, None), (4, 3, None), (3, 2, None), (2, 2, (-10.0, 10.0))])
+@pytest.mark.parametrize("N, m, rates", [(3, 3, None), (2, 3, None), (4, 3, None), (3, 2, None), (2, 2, (-10.0, 10.0)),
+                                          (3, 2, (-30.0, 40.0)), (1, 3, None), (1, 15, None)])
 def test_the_enumerated_active_set_is_the_searchs(N, m, rates):
     """Where the rollout enumerates the active sets (``qp.enumerates``: 27 or fewer), it finds one
     on hostile instances (a quarter with u(k-1) at a limit, so rows through the origin; alpha
@@ -386,6 +387,21 @@ def test_the_enumerated_active_set_is_the_searchs(N, m, rates):
     err = np.max(np.abs(z_e - z_s), axis=1) / scale
     assert np.max(err[found]) < 1e-9, (np.max(err[found]), np.argmax(np.where(found, err, 0)))
     assert np.array_equal(fb, s_slots) and np.array_equal(fst, s_status)
+    # float32: the enumerated set's polished z fails the search's own final test (v <= tau) no more
+    # often than the search's (float32's polish fails it at a few instances either way; at N = 1 the
+    # first set that passed, not the least violating, failed it at 8 and 25 of 600 against 0)
+    qd32 = jax.tree.map(lambda a: a.astype(jnp.float32), d.qp)
+    a32 = (qd32, z_u.astype(jnp.float32), jnp.asarray(l, jnp.float32), jnp.asarray(h, jnp.float32))
+
+    def excess(qd, z, l, h):
+        zs = (qp._polish(qd, z, l, h, qp_enum.enumerate_active_set(qd, z, l, h)[0]),
+              qp._polish(qd, z, l, h, qp._search(qd, z, l, h, it).slots))
+        cons = qp._constraints(qd, l, h)
+        return [jnp.max(jnp.where(cons.valid, v - tau, -jnp.inf))
+                for _, v, tau in (qp._violations(qd, cons, x, z) for x in zs)]
+
+    ex_e, ex_s = (np.asarray(a) > 0 for a in jax.jit(jax.vmap(excess))(*a32))
+    assert np.sum(ex_e) <= np.sum(ex_s), (np.sum(ex_e), np.sum(ex_s), np.nonzero(ex_e & ~ex_s)[0][:5])
     # against the independent brute force, through the rollout's path (qp.solve polishes the enumerated
     # set), on the instances with u(k-1) inside its limits: at a limit the optimum is the origin, z is
     # round-off (1e-12 at states of 1e4) and the cost's gap relative to 1 reaches 1e-7 for the search too
@@ -595,11 +611,12 @@ def test_kkt_on_the_case_on_record():
     _assert_kkt(np.asarray(eta), s, d0, np.asarray(l), np.asarray(h), xs)
 
 
-@pytest.mark.parametrize("rates", [False, True])
-def test_float32_accuracy_of_the_solver(rates):
+@pytest.mark.parametrize("rates,N", [(False, 3), (True, 3), (False, 1)])
+def test_float32_accuracy_of_the_solver(rates, N):
     """float32 solves (the Monte Carlo's controller dtype) against float64, on the paper-like range
-    (alpha in [0, 0.9), R in [0.01, 10], states of scale 300), as documented in docs/qp.md."""
-    static = ng.Static(Np=20, N=3, n_constrained=5 if rates else 3,
+    (alpha in [0, 0.9), R in [0.01, 10], states of scale 300), as documented in docs/qp.md. At
+    N = 1 every row is parallel, and several active sets pass the enumeration within its tolerance."""
+    static = ng.Static(Np=20, N=N, n_constrained=5 if rates else 3,
                        du_min=-60.0 if rates else None, du_max=80.0 if rates else None)
     rng = np.random.default_rng(7)
     n = 5000
