@@ -48,7 +48,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from . import dual_qp, sharding
-from .qp_enum import enum_data, enumerate_active_set, enumerates
+from .qp_enum import check_row, enum_data, enumerate_active_set, enumerates, row_tests
 from ._soa import dot, matvec, unfoldable_one
 
 __all__ = ["QPData", "qp_data", "constrained_du", "du_bounds", "solve", "solve_batch", "LANES", "CHUNK", "SearchState",
@@ -385,31 +385,13 @@ def _active_slots(qd: QPData, z_u, l, h, max_iter: int):
 
 def _feasible(qd: QPData, z_u, l, h):
     """True if ``z_u`` violates no valid constraint beyond its tolerance: the search's first
-    test (:func:`_violations` at ``z = z_u``), row by row on scalars, so that under ``vmap``
-    it is elementwise work on ``(B,)`` arrays rather than on ``(B, 2P)`` ones."""
-    P, N = qd.Ghat.shape
-    eps = jnp.finfo(z_u.dtype).eps
-    zs = [z_u[k] for k in range(N)]
-    az = [jnp.abs(x) + jnp.abs(x) for x in zs]
-    bad = jnp.zeros((), bool)
-    for i in range(P):
-        g = qd.Ghat[i, 0] * zs[0]
-        mag = jnp.abs(qd.Ghat[i, 0]) * az[0]
-        for k in range(1, N):
-            g = g + qd.Ghat[i, k] * zs[k]
-            mag = mag + jnp.abs(qd.Ghat[i, k]) * az[k]
-        nu = qd.nu[i]
-        live = nu > 0
-        nun = jnp.where(live, nu, 1.0)
-        for bnd, upper in ((h[i], True), (l[i], False)):
-            fin = jnp.isfinite(bnd)
-            valid = live & fin
-            b0 = jnp.where(fin, bnd, 0.0)
-            b = jnp.where(valid, (b0 if upper else -b0) / nun, 0.0)
-            sv = (g if upper else -g) - b
-            tau = dual_qp.TOL_FACTOR * eps * (nu * mag + jnp.where(valid, jnp.abs(b0), 0.0))
-            bad = bad | (valid & (nu * sv > tau))
-    return ~bad
+    test (:func:`_violations` at ``z = z_u``), row by row on scalars (:func:`qp_enum.row_tests`),
+    so that under ``vmap`` it is elementwise work on ``(B,)`` arrays rather than on ``(B, 2P)`` ones."""
+    g, bound = row_tests(qd, z_u, l, h)
+    ok, worst = jnp.ones((), bool), jnp.zeros((), z_u.dtype)
+    for j in range(qd.Ghat.shape[0]):
+        ok, worst = check_row(qd, bound, j, g[j], ok, worst)
+    return ok
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))

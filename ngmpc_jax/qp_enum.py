@@ -21,7 +21,8 @@ import jax.numpy as jnp
 from . import dual_qp
 from ._soa import computed_once
 
-__all__ = ["EnumData", "ENUM_MAX_SETS", "ENUM_PIVOT", "enumerates", "enum_data", "enumerate_active_set"]
+__all__ = ["EnumData", "ENUM_MAX_SETS", "ENUM_PIVOT", "enumerates", "enum_data", "enumerate_active_set", "row_tests",
+           "check_row"]
 
 
 class EnumData(NamedTuple):
@@ -87,6 +88,45 @@ def enum_data(Ghat) -> EnumData:
     return EnumData(tuple(Kinv), tuple(C), tuple(ok))
 
 
+def row_tests(qd, z_u, l, h):
+    """``(g, bound)``: the rows' values ``g[i] = Ghat[i] . z_u`` and, for ``(row, side)`` (side
+    ``+1`` upper, ``-1`` lower), ``(normalised bound, valid, tolerance in counts)`` with the
+    search's tolerance (:func:`ngmpc_jax.qp._violations` with ``|z| + |z_u|`` taken as
+    ``2 |z_u|``); written out on scalars, so that under ``vmap`` it is elementwise work on
+    ``(B,)`` arrays. Shared by the enumeration and the loop's first test (``qp._feasible``)."""
+    P, N = qd.Ghat.shape
+    eps = jnp.finfo(z_u.dtype).eps
+    zs = [z_u[k] for k in range(N)]
+    az = [jnp.abs(x) + jnp.abs(x) for x in zs]
+    g, bound = [], {}
+    for i in range(P):
+        gi = qd.Ghat[i, 0] * zs[0]
+        mag = jnp.abs(qd.Ghat[i, 0]) * az[0]
+        for k in range(1, N):
+            gi = gi + qd.Ghat[i, k] * zs[k]
+            mag = mag + jnp.abs(qd.Ghat[i, k]) * az[k]
+        g.append(gi)
+        nu = qd.nu[i]
+        live = nu > 0
+        nun = jnp.where(live, nu, 1.0)
+        for side, raw in ((1, h[i]), (-1, l[i])):
+            fin = jnp.isfinite(raw)
+            b0 = jnp.where(fin, raw, 0.0)
+            bound[i, side] = (b0 / nun, live & fin, dual_qp.TOL_FACTOR * eps * (nu * mag + jnp.abs(b0)))
+    return g, bound
+
+
+def check_row(qd, bound, j, gj, ok, worst):
+    """``ok`` with row ``j`` at value ``gj`` violating neither bound beyond its tolerance, and the
+    largest violation in counts so far (``worst``)."""
+    for side in (1, -1):
+        b, valid, tau = bound[j, side]
+        v = qd.nu[j] * (side * (gj - b))
+        ok = ok & ~(valid & (v > tau))
+        worst = jnp.where(valid & (v > worst), v, worst)   # NaN: ignored, as by the test above
+    return ok, worst
+
+
 def enumerate_active_set(qd, z_u, l, h):
     """``(slots, found)``: the active set of the optimum, found by testing every active set of
     :func:`_active_sets` for the KKT conditions (of those that pass, the one whose violation of
@@ -95,8 +135,8 @@ def enumerate_active_set(qd, z_u, l, h):
     For rows ``S`` at sides ``sigma``: the projection of ``z_u`` onto their hull moves the rows'
     values ``g = Ghat z_u`` by ``delta = c_S - g_S`` on ``S`` and by ``C_S delta`` elsewhere, and
     the multipliers are ``mu = -Kinv_S delta``. The set is the optimum's if every ``sigma_i mu_i
-    >= 0`` and no other row violates a bound beyond the search's tolerance (:func:`_violations`,
-    with ``|z| + |z_u|`` taken as ``2 |z_u|``). Branch-free scalar arithmetic, so that under
+    >= 0`` and no other row violates a bound beyond the search's tolerance (:func:`row_tests`).
+    Branch-free scalar arithmetic, so that under
     ``vmap`` it is a few hundred elementwise operations on ``(B,)`` arrays, where the search takes
     about 1100 a pass and one pass per constraint it adds. Not found (a nearly dependent subset,
     a tie that round-off decides against every set): the caller runs the search.
@@ -104,36 +144,7 @@ def enumerate_active_set(qd, z_u, l, h):
     E = qd.enum
     P, N = qd.Ghat.shape
     dt = z_u.dtype
-    eps = jnp.finfo(dt).eps
-    zs = [z_u[k] for k in range(N)]
-    g, mag = [], []
-    for i in range(P):
-        gi = qd.Ghat[i, 0] * zs[0]
-        mi = jnp.abs(qd.Ghat[i, 0]) * (jnp.abs(zs[0]) + jnp.abs(zs[0]))
-        for k in range(1, N):
-            gi = gi + qd.Ghat[i, k] * zs[k]
-            mi = mi + jnp.abs(qd.Ghat[i, k]) * (jnp.abs(zs[k]) + jnp.abs(zs[k]))
-        g.append(gi)
-        mag.append(mi)
-    bound = {}   # (row, side) -> (normalised bound, valid, tolerance in counts)
-    for i in range(P):
-        nu = qd.nu[i]
-        live = nu > 0
-        nun = jnp.where(live, nu, 1.0)
-        for side, raw in ((1, h[i]), (-1, l[i])):
-            fin = jnp.isfinite(raw)
-            b0 = jnp.where(fin, raw, 0.0)
-            bound[i, side] = (b0 / nun, live & fin, dual_qp.TOL_FACTOR * eps * (nu * mag[i] + jnp.abs(b0)))
-
-    def check(j, gj, ok, worst):
-        """``ok`` and the largest violation in counts so far, with row ``j`` at value ``gj``."""
-        for side in (1, -1):
-            b, valid, tau = bound[j, side]
-            v = qd.nu[j] * (side * (gj - b))
-            ok = ok & ~(valid & (v > tau))
-            worst = jnp.where(valid & (v > worst), v, worst)   # NaN: ignored, as by the test above
-        return ok, worst
-
+    g, bound = row_tests(qd, z_u, l, h)
     oks, worsts, slots = [], [], []
     for si, S, sides in _active_sets(P, N):
         ok = jnp.ones((), bool) if E.ok[si] is None else E.ok[si] > 0
@@ -153,7 +164,7 @@ def enumerate_active_set(qd, z_u, l, h):
             gj = g[j]
             for a in range(q):
                 gj = gj + E.C[si][t, a] * delta[a]
-            ok, worst = check(j, gj, ok, worst)
+            ok, worst = check_row(qd, bound, j, gj, ok, worst)
         oks.append(ok)
         worsts.append(worst)
         slots.append([r if side > 0 else r + P for r, side in zip(S, sides)] + [-1] * (N - q))
