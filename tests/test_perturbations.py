@@ -184,6 +184,41 @@ def test_unstable_scenarios_are_counted(tmp_path):
     assert s["failures"]["unstable"] > 0
 
 
+def test_montecarlo_chunks_score_every_scenario_once_and_run_one_size():
+    """Every (n, chunk_size) up to 120 x 40, enumerated: the chunks score 0 .. n - 1 once each, in
+    order; all run the same number of scenarios, at most chunk_size, and as few chunks as chunk_size
+    allows; each runs the scenarios it scores and at most as many others as there are chunks."""
+    from tuning.montecarlo import chunks
+
+    for n in range(1, 121):
+        for size in range(1, 41):
+            cs = list(chunks(n, size))
+            assert len(cs) == -(-n // size)
+            assert [i for a, b, _ in cs for i in range(a, b)] == list(range(n))
+            runs = {b - f for _, b, f in cs}
+            assert len(runs) == 1 and runs.pop() <= size
+            assert all(0 <= f <= a < b for a, b, f in cs)
+            assert sum(a - f for a, _, f in cs) < len(cs)
+    assert list(chunks(0, 5)) == []
+
+
+def test_montecarlo_with_a_short_last_chunk_equals_one_chunk(paper_cfg):
+    """13 scenarios in chunks of at most 5 (three of 5, the last one running 8 .. 12 and scoring
+    10 .. 12) give every metric of the same 13 in one chunk, bit for bit."""
+    from ngmpc_jax.config import replace
+    from ngmpc_jax.design import params_from_config
+    from tuning.montecarlo import run_montecarlo
+
+    cfg = replace(paper_cfg, {"experiment.duration_s": 1.5, "tuning.duration_s": None,
+                              "montecarlo.envelope_scenarios": 0})
+    p = params_from_config(cfg)
+    one = run_montecarlo(replace(cfg, {"montecarlo.chunk_size": 13}), p, 13, 4, progress=False)
+    three = run_montecarlo(replace(cfg, {"montecarlo.chunk_size": 5}), p, 13, 4, progress=False)
+    for name, v in one.metrics.items():
+        np.testing.assert_array_equal(three.metrics[name], v, err_msg=name)
+    assert np.isfinite(one.metrics["rise_time_s"]).all()
+
+
 @pytest.mark.parametrize("override,field", [
     ("perturbations.deadzone_extend=-1.0", "perturbations.deadzone_extend"),
     ("perturbations.delay=1.5", "perturbations.delay"),

@@ -41,7 +41,7 @@ from ngmpc_jax.stability import perturbed_loop_stable
 from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
                                  perturbation_static, simulated_plant)
 
-__all__ = ["MonteCarloResult", "run_montecarlo", "summarise", "FAILURE_REASONS", "scenarios_csv", "write_outputs",
+__all__ = ["MonteCarloResult", "chunks", "run_montecarlo", "summarise", "FAILURE_REASONS", "scenarios_csv", "write_outputs",
            "summary_line", "shown"]
 
 
@@ -87,6 +87,24 @@ def distance_labels(dist) -> list:
     return out
 
 
+def chunks(n: int, chunk_size: int):
+    """The Monte Carlo's chunks of ``n`` scenarios: ``(start, stop, first)`` per chunk, where
+    ``[start, stop)`` are the scenarios it scores and ``[first, stop)`` those it runs.
+
+    All chunks run the same number of scenarios, so the rollout compiles once: as many chunks as
+    ``chunk_size`` needs, of equal size ``ceil(n / chunks)``; the last one, short by fewer
+    scenarios than there are chunks, starts early and runs again a few scenarios of the chunk
+    before it (a scenario's numbers do not depend on the batch it runs in). ``chunk_size`` 16384
+    and ``n`` 10^6: 62 chunks of 16130, the last one running 60 scenarios twice; before, 61 of
+    16384 and one of 576, two programs per device.
+    """
+    count = -(-n // chunk_size)
+    size = -(-n // count) if n else 0
+    for c in range(count):
+        start, stop = c * size, min(n, (c + 1) * size)
+        yield start, stop, max(0, stop - size)
+
+
 def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = True,
                    controller: str = "ng-cmpc", log=None) -> MonteCarloResult:
     """Run ``n`` perturbed scenarios at every configured distance.
@@ -113,13 +131,12 @@ def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = T
     metrics = {name: np.empty((n, n_dist)) for name in METRIC_NAMES}
     ctrl = controllers.get(controller)
     loop = LoopSpec.from_config(cfg, ctrl, dtype=cfg.montecarlo.dtype, smooth=False)
-    chunk = cfg.montecarlo.chunk_size
     with tqdm(total=n, desc="montecarlo", unit="scenario", disable=not progress, leave=False) as bar:
-        for start in range(0, n, chunk):
-            stop = min(n, start + chunk)
-            res = _run_chunk(cfg, loop, params, scen.slice(start, stop), start, pstatic)
+        for start, stop, first in chunks(n, cfg.montecarlo.chunk_size):
+            res = _run_chunk(cfg, loop, params, scen.slice(first, stop), first, pstatic)
             for name in METRIC_NAMES:
-                metrics[name][start:stop] = np.asarray(getattr(res.metrics, name), np.float64).reshape(-1, n_dist)
+                metrics[name][start:stop] = np.asarray(getattr(res.metrics, name), np.float64).reshape(
+                    -1, n_dist)[start - first:]
             bar.update(stop - start)
 
     stable = np.ones(n, bool)
