@@ -147,7 +147,7 @@ def test_jury_on_closed_loop_matches_spectral_radius(paper_design):
 def _mc(tmp_path, devices, name, extra=()):
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     out = tmp_path / name
-    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "montecarlo", str(PAPER), "--n", "150", "--seed", "5",
+    p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "montecarlo", str(PAPER), "--n", "131", "--seed", "5",
                         "--out", str(out), "--no-progress", "--set", "experiment.duration_s=3",
                         "--set", "montecarlo.chunk_size=64", "--set", "montecarlo.envelope_scenarios=20", *extra],
                        capture_output=True, text=True, env=env, cwd=ROOT)
@@ -157,6 +157,8 @@ def _mc(tmp_path, devices, name, extra=()):
 
 @pytest.mark.slow  # heavy (the default suite stays under 15 min); .ci/run runs it
 def test_montecarlo_same_seed_same_summary_on_1_and_2_devices(tmp_path):
+    # 131 scenarios in chunks of at most 64: three of 44 (132 rows, 66 a device on 2 devices), the last one
+    # re-running scenario 87, so the overlapping last chunk runs sharded too
     out1, s1 = _mc(tmp_path, 1, "one")
     out2, s2 = _mc(tmp_path, 2, "two")
     assert s1["devices"] == 1 and s2["devices"] == 2
@@ -165,12 +167,12 @@ def test_montecarlo_same_seed_same_summary_on_1_and_2_devices(tmp_path):
     assert (out1 / "scenarios.csv").read_text() == (out2 / "scenarios.csv").read_text()
     # the outputs the issue names
     assert {"summary.json", "scenarios.csv", "histograms.png", "envelope.png", "failures.png"} <= {p.name for p in out1.iterdir()}
-    assert s1["n_scenarios"] == 150 and s1["seed"] == 5
+    assert s1["n_scenarios"] == 131 and s1["seed"] == 5
     assert set(s1["failures"]) == {"unstable", "not_settled", "non_finite", "overshoot", "constraint_violated", "hunting"}
     for m in ["rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm"]:
         assert {"p5", "p50", "p95", "mean", "max"} <= set(s1["metrics"][m])
     rows = (out1 / "scenarios.csv").read_text().splitlines()
-    assert len(rows) == 151 and rows[0].startswith("scenario,gain,")
+    assert len(rows) == 132 and rows[0].startswith("scenario,gain,")
     # a different seed gives different scenarios
     _, s3 = _mc(tmp_path, 1, "three", ["--seed", "6"])
     assert s3["metrics"] != s1["metrics"]

@@ -12,7 +12,7 @@ Metrics percentiles are over all (scenario, distance) pairs with finite values (
 over the distances) and per distance (``metrics_by_distance``). Values computed in float32
 (``montecarlo.dtype``) are written to 6 significant digits, float32's precision.
 
-Chunks of ``montecarlo.chunk_size`` scenarios keep memory bounded; each chunk's
+Chunks of at most ``montecarlo.chunk_size`` scenarios, all of one size, keep memory bounded; each chunk's
 batch (chunk x distances) is sharded over all devices by the rollout. In a multi-process
 run (``ngmpc montecarlo --distributed``, :mod:`ngmpc_jax.distributed`) every process draws
 the same scenarios, computes its devices' share of each chunk, and receives the whole
