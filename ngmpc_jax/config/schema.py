@@ -211,7 +211,8 @@ class MonteCarloConfig:
     overshoot_limit_pct: float = _nonneg(10.0, "%", "a scenario overshooting more than this fails", show_unit=True)
     hunting_limit_mm: float = _pos(0.5, "mm", "peak-to-peak of y over the last second above this: hunting",
                                    show_unit=True)
-    chunk_size: int = field(default=16384, metadata=meta(">= 1", "", "the most scenarios in a chunk (all chunks run the same number)"))
+    chunk_size: int = field(default=16384, metadata=meta(">= 1", "", "the most scenarios in a chunk (all chunks run "
+                                                         "the same number)"))
     envelope_scenarios: int = field(default=256, metadata=meta(">= 0", "", "scenarios whose trajectories make the "
                                                                "envelope plot"))
     dtype: str = field(default="float32", metadata=meta(("float32", "float64"), "", "controller arithmetic"))
