@@ -364,3 +364,37 @@ def test_a_dead_band_ends_hunting_on_the_physics_plant():
                                                                "anti_hunting.deadband_mm": 3.0}))["results"]]
     assert min(off) > lim, off
     assert max(on) < lim, on
+
+
+def test_exact_batch_friction_is_for_the_population_search_only():
+    """Exact stick/slip in the tuning batch (tuning.batch_friction) runs the exact model; a gradient tuner on it
+    is refused with the field named."""
+    from tuning.batch import make_batch
+
+    for method in ("gradient", "hybrid"):
+        with pytest.raises(ConfigError, match="tuning.batch_friction = 'exact' needs tuning.method = 'population'"):
+            load_config(PHYSICS, ['tuning.batch_friction="exact"', f'tuning.method="{method}"'])
+    with pytest.raises(ConfigError, match="tuning.batch_friction"):
+        load_config(PHYSICS, ['tuning.batch_friction="smooth"'])
+    for fr in ("lugre", "exact"):
+        cfg = load_config(PHYSICS, [f'tuning.batch_friction="{fr}"', 'tuning.method="population"'])
+        assert make_batch(cfg, 2, 1).plant.friction == fr
+        assert make_batch(cfg, 2, 1, friction="lugre").plant.friction == "lugre"   # the baselines' gradient tuner
+
+
+def test_an_anti_hunting_option_may_start_off():
+    """A dead band or compensation starting at 0 (off) on its lower bound 0 is tuned from 0.1 % of the range;
+    any other start on a bound is still refused."""
+    from tuning.problem import make_problem
+
+    on = ['anti_hunting.deadband="freeze"', "anti_hunting.friction_comp=true", "tuning.n_plants=1",
+          'tuning.tuned=["R", "deadband_mm", "u_comp_pwm"]']
+    prob = make_problem(load_config(PAPER, on))
+    p0 = prob.params(prob.theta0())
+    assert float(p0.deadband_mm) == pytest.approx(1e-3 * 3.0, rel=1e-9)   # bounds [0, 3] mm
+    assert float(p0.u_comp_pwm) == pytest.approx(1e-3 * 80.0, rel=1e-9)   # bounds [0, 80] counts
+    assert float(p0.R) == pytest.approx(0.1, rel=1e-12)
+    with pytest.raises(ConfigError, match=r"tuning.deadband_mm bounds \[0.5, 3\] must strictly contain"):
+        make_problem(load_config(PAPER, on + ["tuning.deadband_mm=[0.5, 3.0]"]))
+    with pytest.raises(ConfigError, match=r"tuning.alpha bounds \[0.1, 0.9\] must strictly contain"):
+        make_problem(load_config(PAPER, on[:2] + ['tuning.tuned=["alpha"]', "tuning.alpha=[0.1, 0.9]"]))

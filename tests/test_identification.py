@@ -166,11 +166,12 @@ def test_physics_config_errors_name_the_field():
 
 @pytest.mark.slow  # 20-32 s: in the slow pass, to keep the default suite under 15 minutes
 def test_tuner_batch_runs_the_lugre_physics_plant():
-    """The tuner's batch holds the physics plant with its LuGre friction (smooth, and it can stick), and its loss has a
-    finite gradient that agrees with central differences along a random direction."""
+    """With tuning.batch_friction = "lugre" (physics.toml tunes on exact friction, by population search), the tuner's
+    batch holds the physics plant with LuGre friction (smooth, and it can stick), and its loss has a finite gradient
+    that agrees with central differences along a random direction."""
     from tuning.problem import make_problem
 
-    cfg = load_config(PHYSICS, ["tuning.n_plants=1", "experiment.distances_mm=[60.0]"])
+    cfg = load_config(PHYSICS, ["tuning.n_plants=1", "experiment.distances_mm=[60.0]", 'tuning.batch_friction="lugre"'])
     prob = make_problem(cfg, steps=120)
     plant = prob.batch.plant
     assert isinstance(plant, ph.PhysicsPlant) and plant.friction == "lugre" and plant.mass.shape == (2,)
@@ -187,10 +188,17 @@ def test_tuner_batch_runs_the_lugre_physics_plant():
 
 
 def test_tuning_duration_is_checked():
+    """Below 1 s the config is refused; longer than the experiment only the tuner refuses it, so that a shorter
+    experiment (a quick simulate or Monte Carlo of physics.toml, whose tuning horizon is 8 s) still runs."""
+    from tuning.problem import make_problem
+
     with pytest.raises(ConfigError, match=r"^tuning.duration_s must be >= 1 s"):
         load_config(PHYSICS, ["tuning.duration_s=0.5"])
-    with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s"):
-        load_config(PHYSICS, ["tuning.duration_s=30.0"])
+    with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s \(20 s\), got 30"):
+        make_problem(load_config(PHYSICS, ["tuning.duration_s=30.0"]))
+    cfg = load_config(PHYSICS, ["experiment.duration_s=4.0"])   # tuning.duration_s = 8: fine until tuned
+    with pytest.raises(ConfigError, match=r"^tuning.duration_s must be <= experiment.duration_s \(4 s\), got 8"):
+        make_problem(cfg)
 
 
 def test_identify_accepts_the_arx_paper_config(capsys, tmp_path):

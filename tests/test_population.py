@@ -161,10 +161,22 @@ def test_generalisation_report_section(paper_cfg):
 
     cfg = ng.load_config(PAPER, ["experiment.duration_s=2.0", "tuning.holdout_n=16", "montecarlo.envelope_scenarios=0"])
     p = ng.params_from_config(cfg)
-    g = generalisation(cfg, p, p._replace(R=jnp.asarray(0.05)))
-    assert set(g["held_out"]) == {"start", "start, k = 0", "tuned"} and g["ood_seed"] == g["seed"] + 1
+    tuned = p._replace(R=jnp.asarray(0.05))
+    g = generalisation(cfg, p, tuned)
+    assert set(g["held_out"]) == {"start", "start, k = 0", "tuned", "tuned, k = 0"} and g["ood_seed"] == g["seed"] + 1
     text = "\n".join(generalisation_md(g))
-    assert "widened 1.5x" in text and "start, k = 0" in text
+    assert "widened 1.5x" in text and "start, k = 0" in text and "with k = 0:" in text
+    # The nonlinear gain's own row: the tuned gains with k = 0, against a Monte Carlo run here.
+    from tuning.montecarlo import run_montecarlo, summarise
+
+    direct = summarise(run_montecarlo(cfg, tuned._replace(k=jnp.asarray(0.0)), 16, cfg.tuning.holdout_seed),
+                       controller="ng-cmpc", config=cfg.source, package_version="")
+    assert g["held_out"]["tuned, k = 0"]["metrics"] == direct["metrics"]
+    t, t0 = (g["held_out"][k]["failure_rate"] for k in ("tuned", "tuned, k = 0"))
+    assert g["gain_verdict"]["held_out"]["failure rate [%]"] == ("better" if t < t0 else "the same" if t == t0
+                                                                 else "worse")
+    g0 = generalisation(cfg, p, tuned._replace(k=jnp.asarray(0.0)))   # tuned CMPC: no such row
+    assert "tuned, k = 0" not in g0["held_out"] and "gain_verdict" not in g0
     for where in ("held_out", "ood"):
         assert set(g["verdict"][where].values()) <= {"beats both", "ties", "does not beat both"}
     assert math.isfinite(g["held_out"]["tuned"]["failure_rate"])

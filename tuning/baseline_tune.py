@@ -65,7 +65,7 @@ def tune_baseline(cfg: Config, kind: str, *, progress: bool = True) -> BaselineO
     ctrl = controllers.get(kind)
     bounds = {k: b for k, (_, b) in ctrl.tunable(cfg).items()}
     t = cfg.tuning
-    batch = make_batch(cfg, t.n_plants, t.seed)
+    batch = make_batch(cfg, t.n_plants, t.seed, friction="lugre")   # a gradient tuner: never exact stick/slip
     data = batch.data()
     base = ctrl.params(cfg)
     loop = LoopSpec.from_config(cfg, ctrl, dtype=t.dtype)

@@ -89,8 +89,11 @@ def _with_nominal(cfg: Config, scen: ScenarioSet) -> ScenarioSet:
     return out
 
 
-def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = True) -> TuningBatch:
-    """The nominal plant and ``n_plants`` perturbed ones from ``seed``, at every configured distance."""
+def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = True,
+               friction: str | None = None) -> TuningBatch:
+    """The nominal plant and ``n_plants`` perturbed ones from ``seed``, at every configured distance.
+
+    ``friction``: the physics plant's friction in the batch (default ``tuning.batch_friction``)."""
     scen = draw_scenarios(cfg, n_plants, seed)
     if differentiable:
         scen = differentiable_scenarios(scen)
@@ -101,9 +104,11 @@ def make_batch(cfg: Config, n_plants: int, seed: int, *, differentiable: bool = 
     refs, start, rows, nd = experiment_rows(cfg)   # rows per plant; nd metric rows (distances, or profile steps)
     pert = jax.tree.map(lambda x: jnp.repeat(x, rows, axis=0), perturbation_arrays(scen, 0))
     nominal = plant_from_config(cfg.plant)
-    # The physics plant's exact stick/slip makes the loss discontinuous in the gains: tune on LuGre friction,
-    # a smooth ODE whose bristles still hold the rod (so the batch sees sticking and hunting; the tanh could not).
-    plant = simulated_plant(cfg, scen, rows, friction="lugre" if differentiable else None)
+    # The physics plant's exact stick/slip makes the loss discontinuous in the gains: by default tune on LuGre
+    # friction, a smooth ODE whose bristles still hold the rod (so the batch sees sticking; the tanh could not).
+    # tuning.batch_friction = "exact" (population search only) runs the held-out acceptance's own breakaway.
+    friction = (friction or cfg.tuning.batch_friction) if differentiable else None
+    plant = simulated_plant(cfg, scen, rows, friction=friction)
     linear, max_delay = None, 0
     if cfg.plant.kind == "arx":  # the Jury test's view of each plant, for the robust-stability term
         Ap, Bp, Cp, gain, delay = linear_plants(cfg, scen)

@@ -5,7 +5,9 @@ Three gain sets run on the same perturbed plants:
 * ``start``: the config's own gains (Table 1 for ``configs/paper.toml``);
 * ``start, k = 0``: the same with the nonlinear gain off, i.e. plain CMPC, the simplest
   alternative a control engineer has;
-* ``tuned``: the tuner's.
+* ``tuned``: the tuner's;
+* ``tuned, k = 0``: the tuner's with the nonlinear gain off (where it is on): what the
+  nonlinear gain itself adds to the tuned gains.
 
 Two plant sets, both drawn from seeds the tuner never saw and with the real quantisers:
 
@@ -81,6 +83,8 @@ def generalisation(cfg: Config, start, tuned, *, held_out: dict | None = None, p
     """
     t = cfg.tuning
     gains = {"start": start, "start, k = 0": start._replace(k=np.asarray(0.0)), "tuned": tuned}
+    if np.any(np.asarray(tuned.k) != 0.0):
+        gains["tuned, k = 0"] = tuned._replace(k=np.zeros_like(np.asarray(tuned.k)))
     wide = widen(cfg)
     out = {"held_out": {}, "ood": {}, "n": t.holdout_n, "seed": t.holdout_seed, "ood_seed": t.holdout_seed + 1,
            "ood_factor": OOD_FACTOR, "widened": sorted(k for k in config_to_dict(wide)["perturbations"]
@@ -94,6 +98,17 @@ def generalisation(cfg: Config, start, tuned, *, held_out: dict | None = None, p
             out["held_out"][name] = _summary(cfg, p, t.holdout_n, t.holdout_seed, progress)
         out["ood"][name] = _summary(wide, p, t.holdout_n, t.holdout_seed + 1, progress)
     out["verdict"] = {where: _verdict(out[where]) for where in ("held_out", "ood")}
+    if "tuned, k = 0" in gains:
+        out["gain_verdict"] = {where: _gain_verdict(out[where]) for where in ("held_out", "ood")}
+    return out
+
+
+def _gain_verdict(s: dict) -> dict:
+    """Per criterion: do the tuned gains do better with their nonlinear gain than with k = 0?"""
+    out = {}
+    for metric, stat, label in CRITERIA:
+        t, t0 = _value(s["tuned"], metric, stat), _value(s["tuned, k = 0"], metric, stat)
+        out[label] = "better" if t < t0 else ("the same" if t == t0 else "worse")
     return out
 
 
@@ -124,7 +139,8 @@ def generalisation_md(g: dict) -> list[str]:
          f"Each gain set on the same {g['n']} perturbed plants x every distance, pooled (real quantisers): held out "
          f"(seed {g['seed']}, the config's `[perturbations]`) and out of distribution (seed {g['ood_seed']}, every "
          f"range widened {g['ood_factor']:g}x about its nominal value: {', '.join(g['widened'])}). `start, k = 0` is "
-         "plain CMPC with the start's other gains.", "",
+         "plain CMPC with the start's other gains" + ("; `tuned, k = 0` the tuned gains with the nonlinear gain off."
+                                                      if "gain_verdict" in g else "."), "",
          "| plants | gains | " + " | ".join(label for _, _, label in CRITERIA) + " |",
          "|---|---|" + "---|" * len(CRITERIA)]
     for where, title in (("held_out", "held out"), ("ood", "widened 1.5x")):
@@ -134,5 +150,11 @@ def generalisation_md(g: dict) -> list[str]:
     for where, title in (("held_out", "On the held-out plants"), ("ood", "On the widened plants")):
         v = g["verdict"][where]
         L.append(f"{title} the tuned gains: " + "; ".join(f"{label} **{res}**" for label, res in v.items()) + ".")
+    if "gain_verdict" in g:
+        L.append("")
+        for where, title in (("held_out", "On the held-out plants"), ("ood", "On the widened plants")):
+            v = g["gain_verdict"][where]
+            L.append(f"{title}, the tuned gains with their nonlinear gain against the same with k = 0: "
+                     + "; ".join(f"{label} **{res}**" for label, res in v.items()) + ".")
     L.append("")
     return L

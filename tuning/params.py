@@ -7,7 +7,9 @@ tuned parameter); :func:`to_params` maps it into the bounds of a
 * ``k``, ``e_max``, ``R``: logarithmic squashing into ``[lo, hi]`` (``lo > 0``),
   ``x = exp(log lo + (log hi - log lo) sigmoid(theta))``;
 * ``alpha``: ``x = lo + (hi - lo) sigmoid(theta)`` with ``0 <= lo < hi < 1``; the same linear
-  squashing for the anti-hunting options ``deadband_mm`` and ``u_comp_pwm`` (issue 17);
+  squashing for the anti-hunting options ``deadband_mm`` and ``u_comp_pwm`` (issue 17), which
+  may start at 0 (off) on a lower bound of 0: :func:`to_theta` then starts 0.1 % of the range
+  inside it;
 * ``poles`` (``n+1`` reals): sorted and distinct inside ``(lo, hi)`` with
   ``-1 < lo < hi < 1``, as cumulative sums of softmax gaps,
   ``p_i = lo + (hi - lo) sum_{j <= i} g_j`` with gaps
@@ -30,6 +32,10 @@ __all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE"]
 
 _LOG = ("k", "e_max", "R")
 _LINEAR = ("alpha", "deadband_mm", "u_comp_pwm")
+# The anti-hunting options may start at 0 (off) on their lower bound 0: the search then starts at this fraction of
+# the range inside it (3 um of dead band, 0.08 counts of compensation with the default bounds).
+_OFF_AT_ZERO = ("deadband_mm", "u_comp_pwm")
+_OFF_START = 1e-3
 _MIN_GAP = 1e-4  # smallest pole spacing, as a fraction of the poles' interval
 
 
@@ -90,7 +96,10 @@ def to_theta(params: Params, space: TuningSpace) -> dict:
         if name in _LOG:
             theta[name] = log_unsquash(x, lo, hi)
         elif name in _LINEAR:
-            theta[name] = _logit((x - lo) / (hi - lo))
+            frac = (x - lo) / (hi - lo)
+            if name in _OFF_AT_ZERO:   # a start of 0 (the option off) on the bound: start just inside it
+                frac = jnp.maximum(frac, _OFF_START)
+            theta[name] = _logit(frac)
         else:
             x = jnp.sort(x, axis=-1)
             frac = (x - lo) / (hi - lo)

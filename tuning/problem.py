@@ -16,6 +16,7 @@ import numpy as np
 
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.config import Config, ConfigError
+from ngmpc_jax.config.rules import tuning_horizon
 from ngmpc_jax.design import Params, make_design, params_from_config
 from ngmpc_jax.limits import PWM_LIMIT
 from ngmpc_jax.loop import LoopSpec
@@ -23,7 +24,7 @@ from ngmpc_jax.loop import LoopSpec
 from .batch import TuningBatch, make_batch
 from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, robust_radius, scenario_loss,
                         stability_penalty, stability_radii)
-from .params import TuningSpace, to_params, to_theta
+from .params import _OFF_AT_ZERO, TuningSpace, to_params, to_theta
 
 __all__ = ["TuningProblem", "make_problem", "objective_settings"]
 
@@ -141,9 +142,12 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
         src = {"k": "nonlinear_gain.k", "e_max": "nonlinear_gain.e_max", "R": "mpc.R", "alpha": "mpc.alpha",
                "poles": "observer.poles", "deadband_mm": "anti_hunting.deadband_mm",
                "u_comp_pwm": "anti_hunting.u_comp_pwm"}[name]
+        if name in _OFF_AT_ZERO and lo == 0.0 and np.all(v == 0.0):
+            continue   # the option's start is "off"; the search starts just inside the bound (params.to_theta)
         if np.any(v <= lo) or np.any(v >= hi):
             raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
-                              f"{src} = {_show(v)}")
+                              f"{src} = {_show(v)}" + (" (or the start is 0, off)" if name in _OFF_AT_ZERO else ""))
+    tuning_horizon(cfg)
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
     if steps is not None:
         T = int(steps)

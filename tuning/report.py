@@ -226,8 +226,10 @@ def _hunting_line(cfg, mb: dict, ma: dict) -> str:
     if cfg.plant.kind == "physics":
         held = {"lugre": "LuGre friction (bristles that hold the rod)", "exact": "exact stick/slip friction",
                 "smooth": "smooth (tanh) friction, which cannot stick"}[cfg.physics_plant.friction]
-        line += (" The plant is the physics model: the tuner's batch ran LuGre friction (smooth, and its bristles "
-                 f"hold the rod), and this Monte Carlo runs the config's {held}.")
+        batch = {"lugre": "LuGre friction (smooth, and its bristles hold the rod)",
+                 "exact": "exact stick/slip friction"}[cfg.tuning.batch_friction]
+        line += (f" The plant is the physics model: the tuner's batch ran {batch}, and this Monte Carlo runs the "
+                 f"config's {held}.")
     return line
 
 

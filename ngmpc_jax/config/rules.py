@@ -121,6 +121,13 @@ def _seeds_differ(s, c):
                           "the held-out Monte Carlo must use draws the tuner never saw")
 
 
+def _batch_friction(s, c):
+    if s["batch_friction"] == "exact" and s["method"] != "population":
+        raise ConfigError(f"tuning.batch_friction = 'exact' needs tuning.method = 'population', got "
+                          f"{s['method']!r}: exact stick/slip makes the loss a step function of the gains, "
+                          "with no gradient to follow")
+
+
 def _grid_size(s, c):
     key = c["key"]
     if s["mode"] == "random":
@@ -207,7 +214,7 @@ SECTION_RULES = {
     "observer": (_distinct("observer.poles", " (repeated poles make placement ill-conditioned)"),),
     "nonlinear_gain": (_gain_finite,),
     "experiment": (_experiment_fits,),
-    "tuning": (_seeds_differ,),
+    "tuning": (_seeds_differ, _batch_friction),
     "tuning.grid": (_grid_size,),
     "pfc_o": (_coincidence, _distinct("pfc_o.observer_poles")),
     "physics_plant": (_physics_consistent,),
@@ -244,7 +251,9 @@ def _horizons(cfg: Config) -> None:
                           f"|p| = {rho:.6g} grows by |p|^Np, beyond float64 over {cfg.mpc.Np} samples")
 
 
-def _tuning_horizon(cfg: Config) -> None:
+def tuning_horizon(cfg: Config) -> None:
+    """The tuning batch's horizon must fit the experiment: checked by the tuner (tuning.problem), not at load, so
+    that a config with a long tuning horizon still simulates a shorter experiment."""
     if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > cfg.experiment.duration_s:
         raise ConfigError(f"tuning.duration_s must be <= experiment.duration_s ({_fmt(cfg.experiment.duration_s)} s), "
                           f"got {_fmt(cfg.tuning.duration_s)}")
@@ -279,7 +288,7 @@ def _tuned_options(cfg: Config) -> None:
             _check(lo < hi, f"tuning.{name}", "a [low, high] pair with low < high", [lo, hi])
 
 
-CONFIG_RULES = (_families_fit_plant, _horizons, _tuning_horizon, _rate_feasible, _tuned_options)
+CONFIG_RULES = (_families_fit_plant, _horizons, _rate_feasible, _tuned_options)
 
 
 def spectral_radius(plant: PlantConfig) -> float:

@@ -377,6 +377,10 @@ class TuningConfig:
     rel_tol: float = field(default=1e-4, metadata=meta(">= 0", "", "relative improvement that counts"))
     gradient: str = field(default="auto", metadata=meta(("auto", "forward", "reverse"), "", "differentiation mode"))
     n_plants: int = field(default=32, metadata=meta("[0, 1000000]", "", "perturbed plants in the batch"))
+    batch_friction: str = field(default="lugre", metadata=meta(("lugre", "exact"), "", "the physics plant's friction "
+                                "in the batch: LuGre (smooth, holds the rod; gradients reach the gains) or exact "
+                                "stick/slip (as the held-out acceptance; tuning.method = 'population' only; PI and "
+                                "PFC-O, tuned by gradient, keep LuGre)"))
     seed: int = field(default=1, metadata=meta(_SEED, "", "seed of the batch and the restarts"))
     holdout_seed: int = field(default=1000, metadata=meta(_SEED, "", "seed of the held-out Monte Carlo"))
     holdout_n: int = field(default=1000, metadata=meta("[1, 10000000]", "", "held-out Monte Carlo scenarios"))
