@@ -30,6 +30,7 @@ from ngmpc_jax.config import PERTURBATION_FAMILIES
 __all__ = ["OOD_FACTOR", "widen", "generalisation", "generalisation_md", "CRITERIA"]
 
 OOD_FACTOR = 1.5
+GAIN_TIE = 0.01   # the nonlinear gain's verdict: a difference under 1 % of the k = 0 value is a tie
 CRITERIA = (("settling_time_s", "p95", "p95 settling time [s]"), ("overshoot_pct", "p95", "p95 overshoot [%]"),
             ("failure_rate", None, "failure rate [%]"))
 
@@ -104,11 +105,13 @@ def generalisation(cfg: Config, start, tuned, *, held_out: dict | None = None, p
 
 
 def _gain_verdict(s: dict) -> dict:
-    """Per criterion: do the tuned gains do better with their nonlinear gain than with k = 0?"""
+    """Per criterion: do the tuned gains do better with their nonlinear gain than with k = 0 (by more than
+    ``GAIN_TIE`` of the k = 0 value)?"""
     out = {}
     for metric, stat, label in CRITERIA:
         t, t0 = _value(s["tuned"], metric, stat), _value(s["tuned, k = 0"], metric, stat)
-        out[label] = "better" if t < t0 else ("the same" if t == t0 else "worse")
+        tol = GAIN_TIE * abs(t0) if np.isfinite(t0) else 0.0
+        out[label] = "better" if t < t0 - tol else ("worse" if t > t0 + tol else "the same (within 1 %)")
     return out
 
 
