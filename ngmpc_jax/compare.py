@@ -73,8 +73,6 @@ def compare(cfg: Config, experiments: dict, *, controller: str = "ng-cmpc", para
         # the simulation starts at rest where the rod was measured first (bumpless, as the rig's controller)
         edits = {"experiment.duration_s": dur, "experiment.start_mm": y0 if y0 else 0.0,
                  "experiment.distances_mm": [r - y0]}
-        if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > dur:   # (a rule ties them; unused here)
-            edits["tuning.duration_s"] = dur
         run = replace(cfg, edits)
         sim = simulate(run, controller=controller, trajectories=True, params=params)["results"][0]
         y_sim, u_sim = np.asarray(sim["y_mm"], np.float64), np.asarray(sim["u_pwm"], np.float64)

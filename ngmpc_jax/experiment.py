@@ -241,12 +241,17 @@ def controller_params(cfg: Config, controller: str, gains_path: str | None = Non
                              or len(src.observer.poles) != len(cfg.observer.poles)):
         raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")
     if ctrl.certifiable:  # the switches are static settings of this config's loop: they must agree
-        for key in ("deadband", "friction_comp"):
-            a, b = getattr(src.anti_hunting, key), getattr(cfg.anti_hunting, key)
-            if a != b:
-                show = lambda v: ("true" if v else "false") if isinstance(v, bool) else f"'{v}'"  # noqa: E731
-                raise ConfigError(f"{gains_path}: anti_hunting.{key} is {show(a)} there but {show(b)} in {cfg.source} "
-                                  f"(run with --set anti_hunting.{key}={show(a).replace(chr(39), chr(34))})")
+        # An option off in the gains is the same option on at zero width here (deadband_mm and u_comp_pwm are
+        # 0 where it is off, and zero widths change no bit), so such gains run as they are.
+        show = lambda v: ("true" if v else "false") if isinstance(v, bool) else f"'{v}'"  # noqa: E731
+        bad = [(key, getattr(src.anti_hunting, key), getattr(cfg.anti_hunting, key))
+               for key in ("deadband", "friction_comp")
+               if getattr(src.anti_hunting, key) not in (getattr(cfg.anti_hunting, key), "off", False)]
+        if bad:
+            raise ConfigError(f"{gains_path}: " + ", ".join(f"anti_hunting.{k} is {show(a)} there but {show(b)} in "
+                                                           f"{cfg.source}" for k, a, b in bad)
+                              + " (run with " + " ".join(f"--set anti_hunting.{k}={show(a).replace(chr(39), chr(34))}"
+                                                         for k, a, _ in bad) + ")")
     return ctrl.params(src)
 
 

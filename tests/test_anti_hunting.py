@@ -120,9 +120,42 @@ def test_defaults_are_the_paper_and_zero_widths_change_no_bit():
     assert "anti_hunting" not in config_to_dict(cfg)   # the paper's config writes no such section
     base = jax_loop(cfg, 20.0, 300)
     np.testing.assert_allclose(base, numpy_loop(cfg, 20.0, 300), rtol=0, atol=1e-9)
-    zero = load_config(PAPER, ['anti_hunting.deadband="hold"', "anti_hunting.deadband_mm=0.0",
-                               "anti_hunting.friction_comp=true", "anti_hunting.u_comp_pwm=0.0"])
-    assert np.array_equal(jax_loop(zero, 20.0, 300), base)   # |e| < 0 never holds; + 0 is exact
+    for mode in ("hold", "freeze"):
+        zero = load_config(PAPER, [f'anti_hunting.deadband="{mode}"', "anti_hunting.deadband_mm=0.0",
+                                   "anti_hunting.friction_comp=true", "anti_hunting.u_comp_pwm=0.0"])
+        assert np.array_equal(jax_loop(zero, 20.0, 300), base)   # |e| < 0 never holds; + 0 is exact
+
+
+def test_physics_config_at_zero_width_is_the_paper_controller_bit_for_bit():
+    """configs/physics.toml switches the options on at zero width: its Monte Carlo (float32 controller, exact
+    stick/slip, quantisers, delay) gives the same bits as with the options off."""
+    from tuning.montecarlo import run_montecarlo
+
+    short = ["experiment.duration_s=3.0", "tuning.duration_s=3.0", 'physics_plant.friction="exact"',
+             "montecarlo.envelope_scenarios=0"]
+    on = load_config(PHYSICS, short)
+    off = load_config(PHYSICS, short + ['anti_hunting.deadband="off"', "anti_hunting.friction_comp=false"])
+    assert on.anti_hunting.deadband == "freeze" and on.anti_hunting.friction_comp and on.montecarlo.dtype == "float32"
+    a = run_montecarlo(on, ng.params_from_config(on), 6, 3, progress=False)
+    b = run_montecarlo(off, ng.params_from_config(off), 6, 3, progress=False)
+    for key in a.metrics:
+        assert np.array_equal(np.asarray(a.metrics[key]), np.asarray(b.metrics[key]), equal_nan=True), key
+
+
+def test_gains_with_the_options_off_run_on_a_config_that_has_them_on(tmp_path):
+    """Table 1's gains (options off) against physics.toml (on at zero width) run as they are; gains with an option
+    on against a config with it off are refused, every mismatch named in one line."""
+    from ngmpc_jax.experiment import controller_params
+
+    phys = load_config(PHYSICS)
+    p = controller_params(phys, "ng-cmpc", str(PAPER))
+    assert float(p.deadband_mm) == 0.0 and float(p.u_comp_pwm) == 0.0 and float(p.k) == 12.0
+    tuned = tmp_path / "tuned.toml"
+    tuned.write_text(PHYSICS.read_text().replace("deadband_mm = 0.0", "deadband_mm = 0.05"))
+    with pytest.raises(ConfigError, match=r"tuned.toml: anti_hunting.deadband is 'freeze' there but 'off' in .*"
+                                          r"anti_hunting.friction_comp is true there but false in .*\(run with "
+                                          r'--set anti_hunting.deadband="freeze" --set anti_hunting.friction_comp=true\)'):
+        controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
 
 
 @pytest.fixture(scope="module", params=[("freeze_comp", []), ("hold", RATE), ("comp", [])],
@@ -274,12 +307,36 @@ def test_verify_refuses_an_edited_anti_hunting_section(edit, message):
     (['anti_hunting.deadband="hold"', "anti_hunting.deadband_mm=-1"], "anti_hunting.deadband_mm must be"),
     (["anti_hunting.u_comp_pwm=10"], "anti_hunting.u_comp_pwm is 10 but anti_hunting.friction_comp = false"),
     (["anti_hunting.friction_comp=1"], "anti_hunting.friction_comp must be true or false"),
-    (['tuning.tuned=["R", "deadband_mm"]'], "tuning.tuned includes 'deadband_mm', which does nothing unless"),
     (['tuning.tuned=["bogus"]'], "tuning.tuned"),
 ])
 def test_bad_anti_hunting_config_names_the_field(overrides, message):
     with pytest.raises(ConfigError, match=message):
         load_config(PAPER, overrides)
+
+
+def test_only_the_gradient_tuners_run_the_smooth_forms():
+    """The population search and the grid take no gradient: they score the exact rules of the exported controller;
+    the gradient and hybrid tuners the smooth forms (so that gradients reach the widths)."""
+    from tuning.problem import make_problem
+
+    on = ['anti_hunting.deadband="freeze"', "anti_hunting.deadband_mm=0.1", "tuning.n_plants=1",
+          'tuning.tuned=["R", "deadband_mm"]']
+    for method, smooth in (("population", False), ("gradient", True), ("hybrid", True)):
+        prob = make_problem(load_config(PAPER, on + [f'tuning.method="{method}"']))
+        assert prob.loop.static.smooth_anti_hunting is smooth, method
+    assert make_problem(load_config(PAPER, on + ['tuning.method="gradient"']),
+                        smooth=False).loop.static.smooth_anti_hunting is False   # what the grid asks for
+
+
+def test_tuning_an_option_that_is_off_is_refused_by_the_tuner():
+    """Tuning an option that is switched off is refused by the tuner (not at load: a config that tunes the options
+    still runs with one switched off)."""
+    from tuning.problem import make_problem
+
+    cfg = load_config(PAPER, ['tuning.tuned=["R", "deadband_mm"]', "tuning.n_plants=1"])
+    with pytest.raises(ConfigError, match="tuning.tuned includes 'deadband_mm', which does nothing unless"):
+        make_problem(cfg)
+    load_config(PHYSICS, ['anti_hunting.deadband="off"'])   # physics.toml tunes deadband_mm: loads all the same
 
 
 def test_cli_bad_anti_hunting_value_is_one_line_exit_2(tmp_path):
@@ -374,6 +431,7 @@ def test_exact_batch_friction_is_for_the_population_search_only():
     for method in ("gradient", "hybrid"):
         with pytest.raises(ConfigError, match="tuning.batch_friction = 'exact' needs tuning.method = 'population'"):
             load_config(PHYSICS, ['tuning.batch_friction="exact"', f'tuning.method="{method}"'])
+    load_config(PAPER, ['tuning.batch_friction="exact"', 'tuning.method="gradient"'])   # linear plant: no friction
     with pytest.raises(ConfigError, match="tuning.batch_friction"):
         load_config(PHYSICS, ['tuning.batch_friction="smooth"'])
     for fr in ("lugre", "exact"):

@@ -1,6 +1,6 @@
 """Do the tuned gains hold on plants the tuner never saw? The tune report's held-out comparison.
 
-Three gain sets run on the same perturbed plants:
+Three gain sets (four where the tuned nonlinear gain is on) run on the same perturbed plants:
 
 * ``start``: the config's own gains (Table 1 for ``configs/paper.toml``);
 * ``start, k = 0``: the same with the nonlinear gain off, i.e. plain CMPC, the simplest
@@ -30,7 +30,7 @@ from ngmpc_jax.config import PERTURBATION_FAMILIES
 __all__ = ["OOD_FACTOR", "widen", "generalisation", "generalisation_md", "CRITERIA"]
 
 OOD_FACTOR = 1.5
-GAIN_TIE = 0.01   # the nonlinear gain's verdict: a difference under 1 % of the k = 0 value is a tie
+GAIN_TIE = 0.01   # the nonlinear gain's verdict: a difference under 1 % of the k = 0 value (or 1 plant) is a tie
 CRITERIA = (("settling_time_s", "p95", "p95 settling time [s]"), ("overshoot_pct", "p95", "p95 overshoot [%]"),
             ("failure_rate", None, "failure rate [%]"))
 
@@ -111,7 +111,9 @@ def _gain_verdict(s: dict) -> dict:
     for metric, stat, label in CRITERIA:
         t, t0 = _value(s["tuned"], metric, stat), _value(s["tuned, k = 0"], metric, stat)
         tol = GAIN_TIE * abs(t0) if np.isfinite(t0) else 0.0
-        out[label] = "better" if t < t0 - tol else ("worse" if t > t0 + tol else "the same (within 1 %)")
+        if stat is None:   # a failure rate: one plant's difference is no verdict either
+            tol = max(tol, 100.0 / max(1, s["tuned"]["n_scenarios"]))
+        out[label] = "better" if t < t0 - tol else ("worse" if t > t0 + tol else "the same (within 1 % or 1 plant)")
     return out
 
 

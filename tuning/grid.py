@@ -153,7 +153,7 @@ def grid_search(cfg: Config, *, progress: bool = True, n_plants: int | None = No
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
-    prob = make_problem(cfg, n_plants=n_plants, steps=steps)
+    prob = make_problem(cfg, n_plants=n_plants, steps=steps, smooth=False)   # no gradient: the exact rules
     pts = grid_points(cfg)
     params = _params(prob, pts)
     P = next(iter(pts.values())).size

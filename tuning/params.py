@@ -97,8 +97,8 @@ def to_theta(params: Params, space: TuningSpace) -> dict:
             theta[name] = log_unsquash(x, lo, hi)
         elif name in _LINEAR:
             frac = (x - lo) / (hi - lo)
-            if name in _OFF_AT_ZERO:   # a start of 0 (the option off) on the bound: start just inside it
-                frac = jnp.maximum(frac, _OFF_START)
+            if name in _OFF_AT_ZERO and lo == 0.0:   # a start of 0 (the option off) on the bound: just inside it
+                frac = jnp.where(x == 0.0, _OFF_START, frac)
             theta[name] = _logit(frac)
         else:
             x = jnp.sort(x, axis=-1)

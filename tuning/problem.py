@@ -16,7 +16,7 @@ import numpy as np
 
 from ngmpc_jax.closed_loop import rollout
 from ngmpc_jax.config import Config, ConfigError
-from ngmpc_jax.config.rules import tuning_horizon
+from ngmpc_jax.config.rules import tuned_options, tuning_horizon
 from ngmpc_jax.design import Params, make_design, params_from_config
 from ngmpc_jax.limits import PWM_LIMIT
 from ngmpc_jax.loop import LoopSpec
@@ -128,9 +128,16 @@ class TuningProblem:
 
 
 def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None = None,
-                 steps: int | None = None) -> TuningProblem:
-    """The problem of ``cfg.tuning`` (``n_plants``, ``seed``, ``steps`` override it, for tests)."""
+                 steps: int | None = None, smooth: bool | None = None) -> TuningProblem:
+    """The problem of ``cfg.tuning`` (``n_plants``, ``seed``, ``steps`` override it, for tests).
+
+    ``smooth``: run the anti-hunting options' smooth forms (dead band and compensation blended over
+    ``anti_hunting.*_smooth_mm``), so that gradients reach their widths; default: where a gradient is
+    taken (``tuning.method`` gradient or hybrid). Otherwise the exact rules of the exported controller.
+    """
     t = cfg.tuning
+    if smooth is None:
+        smooth = t.method != "population"
     try:
         space = TuningSpace.from_config(t)
     except ValueError as exc:
@@ -146,8 +153,10 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
             continue   # the option's start is "off"; the search starts just inside the bound (params.to_theta)
         if np.any(v <= lo) or np.any(v >= hi):
             raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
-                              f"{src} = {_show(v)}" + (" (or the start is 0, off)" if name in _OFF_AT_ZERO else ""))
+                              f"{src} = {_show(v)}" + (" (a start of 0, off, needs a lower bound of 0)"
+                                                       if name in _OFF_AT_ZERO and np.all(v == 0.0) else ""))
     tuning_horizon(cfg)
+    tuned_options(cfg)
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
     if steps is not None:
         T = int(steps)
@@ -161,7 +170,7 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
     k = t.checkpoint_every
     remat = k if k and T % k == 0 and T > k else 0
     loop = LoopSpec.from_config(cfg, "ng-cmpc", steps=T, dtype=t.dtype, remat=remat)
-    if loop.static.anti_hunting:  # the tuner runs the anti-hunting options' smooth forms (gradients reach them)
+    if loop.static.anti_hunting and smooth:   # the smooth forms of the options, so that gradients reach them
         loop = loop.replace(static=dataclasses.replace(loop.static, smooth_anti_hunting=True))
     prob = TuningProblem(cfg, space, objective_settings(cfg), batch, base, loop)
     try:

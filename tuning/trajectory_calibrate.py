@@ -110,8 +110,6 @@ def _loop(cfg: Config, controller: str, steps: int):
     # stay valid with a start at 0
     edits = {"experiment.duration_s": steps * cfg.plant.Ts, "experiment.start_mm": 0.0, "experiment.profile": [],
              "experiment.distances_mm": [0.5 * cfg.plant.stroke_mm]}
-    if cfg.tuning.duration_s is not None and cfg.tuning.duration_s > steps * cfg.plant.Ts:  # (a rule ties them)
-        edits["tuning.duration_s"] = steps * cfg.plant.Ts
     run = replace(cfg, edits)
     return LoopSpec.from_config(run, controller, dtype="float64", trajectories=True, smooth=False)
 

@@ -122,10 +122,13 @@ def _seeds_differ(s, c):
 
 
 def _batch_friction(s, c):
+    plant = c.get("plant")
+    if plant is not None and plant.kind != "physics":
+        return   # the linear plant has no friction model to choose
     if s["batch_friction"] == "exact" and s["method"] != "population":
         raise ConfigError(f"tuning.batch_friction = 'exact' needs tuning.method = 'population', got "
                           f"{s['method']!r}: exact stick/slip makes the loss a step function of the gains, "
-                          "with no gradient to follow")
+                          "with no gradient to follow (or set tuning.batch_friction = 'lugre')")
 
 
 def _grid_size(s, c):
@@ -276,8 +279,9 @@ def _rate_feasible(cfg: Config) -> None:
                           "no input satisfies both the rate and the amplitude limits (infeasible)")
 
 
-def _tuned_options(cfg: Config) -> None:
-    """The tuner may move an anti-hunting option only where it is switched on."""
+def tuned_options(cfg: Config) -> None:
+    """The tuner may move an anti-hunting option only where it is switched on: checked by the tuner
+    (tuning.problem), not at load, so that a config that tunes them still runs with a switch turned off."""
     ah = cfg.anti_hunting
     for name, on, switch in (("deadband_mm", ah.deadband != "off", "anti_hunting.deadband = 'hold' or 'freeze'"),
                              ("u_comp_pwm", ah.friction_comp, "anti_hunting.friction_comp = true")):
@@ -288,7 +292,7 @@ def _tuned_options(cfg: Config) -> None:
             _check(lo < hi, f"tuning.{name}", "a [low, high] pair with low < high", [lo, hi])
 
 
-CONFIG_RULES = (_families_fit_plant, _horizons, _rate_feasible, _tuned_options)
+CONFIG_RULES = (_families_fit_plant, _horizons, _rate_feasible)
 
 
 def spectral_radius(plant: PlantConfig) -> float:

@@ -228,8 +228,9 @@ class AntiHuntingConfig:
     """Options that end hunting (stick-slip limit cycles) near the target (:mod:`ngmpc_jax.controller`).
 
     Off by default: then the controller is the paper's, bit for bit. The exported controller
-    (real-time, C, MATLAB) uses the exact rules; the tuner (``ngmpc tune``) the smooth ones, of
-    the widths below, so that gradients reach ``deadband_mm`` and ``u_comp_pwm``.
+    (real-time, C, MATLAB), the population search and the grid use the exact rules; the gradient
+    and hybrid tuners the smooth ones, of the widths below, so that gradients reach
+    ``deadband_mm`` and ``u_comp_pwm``.
     """
 
     deadband: str = field(default="off", metadata=meta(("off", "hold", "freeze"), "", "error dead band: off; hold "
