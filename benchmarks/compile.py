@@ -38,7 +38,7 @@ def _one(what: str, config: str) -> dict:
         from tuning.tune import optimiser_settings
         from tuning.tuner import gradient_mode, make_optimizer, make_step, n_numbers, restart_starts
 
-        prob = make_problem(cfg)
+        prob = make_problem(cfg, smooth=True)   # a gradient step: the options' smooth forms
         s = optimiser_settings(cfg)
         opt = make_optimizer(s)
         step = make_step(prob.loss, opt, gradient_mode(s.gradient, n_numbers(prob.theta0())), prob.certified)

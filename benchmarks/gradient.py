@@ -45,7 +45,7 @@ def _one(args) -> dict:
     cfg = ng.load_config(args.config, [f"experiment.duration_s={args.steps * 0.01!r}",
                                        f"tuning.checkpoint_every={args.checkpoint_every}"])
     n_plants = max(0, round(args.scenarios / len(cfg.experiment.distances_mm)) - 1)
-    prob = make_problem(cfg, n_plants=n_plants)
+    prob = make_problem(cfg, n_plants=n_plants, smooth=True)   # gradients: the options' smooth forms
     theta, data = prob.theta0(), prob.data()
     if args.mode == PAIRED:
         loss = jax.jit(lambda t, d: prob.loss(t, d)[0])

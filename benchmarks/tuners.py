@@ -278,7 +278,10 @@ def main(argv=None) -> int:
 
     try:
         cfg = ng.load_config(args.config, args.overrides)
-        prob = make_problem(cfg) if args.schedule == 1 else make_schedule(cfg, args.schedule)
+        # one objective for every lane: the options' smooth forms where a lane takes gradients
+        smooth = any(m in ("gradient", "hybrid") for m in args.methods)
+        prob = (make_problem(cfg, smooth=smooth) if args.schedule == 1
+                else make_schedule(cfg, args.schedule, smooth=smooth))
     except (ng.ConfigError, OSError) as e:
         print(f"python -m benchmarks.tuners: {e}", file=sys.stderr)
         return 2

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
 
     cfg = ng.load_config(args.config)
     R = args.restarts or cfg.tuning.restarts
-    prob = make_problem(cfg, steps=args.steps)
+    prob = make_problem(cfg, steps=args.steps, smooth=True)   # gradients: the options' smooth forms
     data = prob.data()
     theta = restart_starts(prob.theta0(), R, cfg.tuning.restart_spread, cfg.tuning.seed)
     fns = {

@@ -43,8 +43,8 @@ and the loop is the paper's, bit for bit). With ``e = yhat(k) - r`` as in 1, ``d
   of Coulomb friction, which the linear model does not hold. ``u_out - u(k)`` is kept
   (``c_last``) for :func:`controller_applied`.
 
-The tuner (``Static.smooth_anti_hunting``) runs smooth forms instead, so gradients reach ``d`` and
-``c``: the band's step becomes ``w(e) = sigmoid((|e| - d) / deadband_smooth_mm)`` (``du w`` for
+The gradient and hybrid tuners (``Static.smooth_anti_hunting``) run smooth forms instead, so gradients
+reach ``d`` and ``c``: the band's step becomes ``w(e) = sigmoid((|e| - d) / deadband_smooth_mm)`` (``du w`` for
 hold, ``xs[-1] w`` for freeze) and ``s(e) = tanh((r - yhat) / comp_smooth_mm) w(e)``. The
 exported controllers (real-time, C, MATLAB) implement the exact rules only.
 """

@@ -65,7 +65,7 @@ class Static:
     r_min: float = -math.inf
     r_max: float = math.inf
     # The anti-hunting options ([anti_hunting]; ngmpc_jax.controller): off by default, and then the
-    # step is the paper's, bit for bit. ``smooth_anti_hunting``: the tuner's smooth forms, of the
+    # step is the paper's, bit for bit. ``smooth_anti_hunting``: the gradient tuners' smooth forms, of the
     # widths below (mm), instead of the exact band and sign.
     deadband: str = "off"           # "off", "hold" or "freeze"
     friction_comp: bool = False

@@ -172,7 +172,7 @@ def test_tuner_batch_runs_the_lugre_physics_plant():
     from tuning.problem import make_problem
 
     cfg = load_config(PHYSICS, ["tuning.n_plants=1", "experiment.distances_mm=[60.0]", 'tuning.batch_friction="lugre"'])
-    prob = make_problem(cfg, steps=120)
+    prob = make_problem(cfg, steps=120, smooth=True)   # a gradient: the options' smooth forms
     plant = prob.batch.plant
     assert isinstance(plant, ph.PhysicsPlant) and plant.friction == "lugre" and plant.mass.shape == (2,)
     assert float(plant.mass[1]) != float(plant.mass[0])  # scenario 1 carries its payload

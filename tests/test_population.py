@@ -173,10 +173,9 @@ def test_generalisation_report_section(paper_cfg):
                        controller="ng-cmpc", config=cfg.source, package_version="")
     assert g["held_out"]["tuned, k = 0"]["metrics"] == direct["metrics"]
     t, t0 = (g["held_out"][k]["failure_rate"] for k in ("tuned", "tuned, k = 0"))
-    tol = max(0.01 * t0, 100.0 * 1 / 16)   # 1 % of the k = 0 value, or one plant of 16
-    assert g["gain_verdict"]["held_out"]["failure rate [%]"] == ("better" if 100 * t < 100 * t0 - tol else "worse"
-                                                                 if 100 * t > 100 * t0 + tol else
-                                                                 "the same (within 1 % or 1 plant)")
+    c, c0 = round(16 * t), round(16 * t0)   # failing plants of 16: one plant's difference is a tie
+    assert g["gain_verdict"]["held_out"]["failure rate [%]"] == ("better" if c < c0 - 1 else "worse" if c > c0 + 1
+                                                                 else "the same (within 1 % or 1 plant)")
     g0 = generalisation(cfg, p, tuned._replace(k=jnp.asarray(0.0)))   # tuned CMPC: no such row
     assert "tuned, k = 0" not in g0["held_out"] and "gain_verdict" not in g0
     for where in ("held_out", "ood"):

@@ -138,6 +138,7 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
     t = cfg.tuning
     if smooth is None:
         smooth = t.method != "population"
+    tuned_options(cfg)   # before the bounds: an option that is off says so, not that its start is on a bound
     try:
         space = TuningSpace.from_config(t)
     except ValueError as exc:
@@ -156,7 +157,6 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
                               f"{src} = {_show(v)}" + (" (a start of 0, off, needs a lower bound of 0)"
                                                        if name in _OFF_AT_ZERO and np.all(v == 0.0) else ""))
     tuning_horizon(cfg)
-    tuned_options(cfg)
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
     if steps is not None:
         T = int(steps)

@@ -18,7 +18,7 @@ A config file has the sections of the paper's Table 1
     [pfc_o]            optional: clrt_s, coincidence (samples), observer_poles (n) (the PFC-O baseline)
     [safety]           optional: y_min_mm, y_max_mm, r_min_mm, r_max_mm (default: from the stroke)
     [anti_hunting]     optional (default off): deadband ("off" | "hold" | "freeze"), deadband_mm,
-                       friction_comp, u_comp_pwm, and the tuner's smoothing widths (issue 17)
+                       friction_comp, u_comp_pwm, and the gradient tuners' smoothing widths (issue 17)
     [tuning]           optional: what ``ngmpc tune`` and ``ngmpc grid`` tune, within which bounds,
                        with which optimiser, objective and margins; sub-tables
                        [tuning.weights] and [tuning.grid] (see :class:`TuningConfig`)

@@ -238,13 +238,13 @@ class AntiHuntingConfig:
                           "state fed to the law is 0, the integral action frozen, the damping of dxhat kept)"))
     deadband_mm: float = field(default=0.0, metadata=meta("[0, 50]", "mm", "half-width of the dead band around "
                                                           "the reference", show_unit=True))
-    deadband_smooth_mm: float = _pos(0.05, "mm", "the tuner's blend width: w(e) = sigmoid((|e| - deadband_mm) / "
+    deadband_smooth_mm: float = _pos(0.05, "mm", "the gradient tuners' blend width: w(e) = sigmoid((|e| - deadband_mm) / "
                                      "this) instead of the exact step", show_unit=True)
     friction_comp: bool = field(default=False, metadata=meta(doc="add u_comp_pwm sign(r - yhat) to the command "
                                                              "outside the dead band (valve dead zone and friction)"))
     u_comp_pwm: float = field(default=0.0, metadata=meta("[0, 255]", "PWM counts", "friction / dead-zone "
                                                          "compensation amplitude", show_unit=True))
-    comp_smooth_mm: float = _pos(0.05, "mm", "the tuner's smooth sign: tanh((r - yhat) / this) instead of sign",
+    comp_smooth_mm: float = _pos(0.05, "mm", "the gradient tuners' smooth sign: tanh((r - yhat) / this) instead of sign",
                                  show_unit=True)
 
     @property
