@@ -130,7 +130,7 @@ def simulate(cfg: Config, *, controller: str = "ng-cmpc", distances_mm=None,
         if cfg.experiment.profile:
             raise ConfigError("--engine realtime runs the steps of experiment.distances_mm; experiment.profile is "
                               "set (use --engine jax)")
-        return _simulate_realtime(cfg, ctrl, dist, trajectories)
+        return _simulate_realtime(cfg, ctrl, dist, trajectories, params)
     loop = LoopSpec.from_config(cfg, ctrl, trajectories=trajectories)
     if loop.profile:
         return _simulate_profile(cfg, ctrl, loop, params, trajectories)
@@ -169,12 +169,12 @@ def _simulate_profile(cfg: Config, ctrl, loop, params, trajectories: bool) -> di
     return {"controller": ctrl.name, "results": results, "profile": [list(p) for p in cfg.experiment.profile]}
 
 
-def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool) -> dict:
+def _simulate_realtime(cfg: Config, ctrl, dist: list, trajectories: bool, params=None) -> dict:
     from .metrics import move_metrics
     from .realtime import RealtimeController, simulate_plant_loop
 
     plant = plant_from_config(cfg.plant)
-    params = ctrl.params(cfg)
+    params = ctrl.params(cfg) if params is None else params   # --gains: the gains given, as the jax engine
     static = ctrl.static(cfg)
     rt = RealtimeController.from_design(ctrl.design(params, static, plant, cfg.plant.Ts), params, static)
     results = []

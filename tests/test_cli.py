@@ -198,6 +198,23 @@ def test_simulate_engine_realtime_same_json_shape(capsys):
     assert d["results"][0]["settling_time_s"] == pytest.approx(d2["results"][0]["settling_time_s"], abs=1e-9)
 
 
+def test_simulate_engine_realtime_runs_the_gains_given(capsys, tmp_path):
+    """--engine realtime --gains FILE runs FILE's gains (it ran the config's and recorded FILE): its metrics equal
+    the jax engine's with the same gains, and differ from the config's own."""
+    gains = tmp_path / "g.toml"
+    gains.write_text(PAPER.read_text().replace("R = 0.1 ", "R = 2.0 ").replace("k = 12.0", "k = 3.0"))
+    common = ["--json", "--distance", "60", "--set", "experiment.duration_s=4"]
+    rows = {}
+    for name, extra in (("rt", ["--engine", "realtime", "--gains", str(gains)]), ("jax", ["--gains", str(gains)]),
+                        ("own", ["--engine", "realtime"])):
+        rc, out, err = run(capsys, "simulate", PAPER, *common, *extra)
+        assert rc == 0, err
+        rows[name] = json.loads(out)["results"][0]
+    assert rows["rt"]["rise_time_s"] == pytest.approx(rows["jax"]["rise_time_s"], abs=1e-9)
+    assert rows["rt"]["settling_time_s"] == pytest.approx(rows["jax"]["settling_time_s"], abs=1e-9)
+    assert rows["rt"]["rise_time_s"] != pytest.approx(rows["own"]["rise_time_s"], abs=1e-3)
+
+
 @pytest.mark.parametrize("flags, expected", [("", None), ("--xla_force_host_platform_device_count=1", 1)])
 def test_the_cli_runs_one_host_device_per_core(flags, expected):
     """Sharded work (Monte Carlo, a population's generation) uses every core only if the CLI asks
