@@ -250,6 +250,7 @@ def test_a_generation_on_two_host_devices_finishes_and_equals_one_device():
     assert word == "ok" and float(diff) == 0.0 and float(spread) > 1e-6   # distinct candidates, identical numbers
 
 
+@pytest.mark.slow  # 30 s; the paper plant's two-device generation stays in the default suite
 def test_a_generation_on_two_host_devices_equals_one_device_on_the_physics_plant():
     """The same check on configs/physics.toml (stick-slip, delay, noise). When the evaluator ran as
     one shard_map program, which XLA compiles differently from the one-device program, 23 of 24

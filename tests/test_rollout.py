@@ -191,6 +191,7 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
     assert outs[0] == outs[1]
 
 
+@pytest.mark.slow  # 66 s (two processes, the QP in the scan); test_results_do_not_depend_on_the_device_count stays
 def test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant():
     """n_constrained 3 (the QP's while loops in the scan), float32, the physics plant (stick-slip)
     with perturbed rigs and a three-step profile, over 2 host devices: every stored command bit
