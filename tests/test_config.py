@@ -184,3 +184,24 @@ def test_a_reference_profile_is_validated():
                          (5, r"^experiment\.profile must be a list of \[time_s, r_mm\] pairs")]:
         with pytest.raises(ConfigError, match=needle):
             replace(cfg, {"experiment.profile": prof})
+
+
+def test_set_reaches_a_sub_table_and_leaves_the_raw_tables_alone():
+    """``--set tuning.weights.overshoot=3`` sets that weight (the rest of [tuning.weights] kept), a sub-table
+    that is not yet in the file is created, and the caller's dictionaries are not changed; a key under a value
+    that is not a table is refused, naming it."""
+    from ngmpc_jax.config.toml_io import apply_overrides
+
+    raw = {"tuning": {"steps": 5, "weights": {"hunting": 10.0, "overshoot": 1.0}}, "mpc": {"R": 0.1}}
+    out = apply_overrides(raw, ["tuning.weights.overshoot=3", "tuning.grid.k=[1.0, 2.0]", "mpc.R=0.2"])
+    assert out == {"tuning": {"steps": 5, "weights": {"hunting": 10.0, "overshoot": 3}, "grid": {"k": [1.0, 2.0]}},
+                   "mpc": {"R": 0.2}}
+    assert raw == {"tuning": {"steps": 5, "weights": {"hunting": 10.0, "overshoot": 1.0}}, "mpc": {"R": 0.1}}
+    with pytest.raises(ConfigError, match=r"tuning\.steps is not a section"):
+        apply_overrides(raw, ["tuning.steps.x=1"])
+    with pytest.raises(ConfigError, match="section.key"):
+        apply_overrides(raw, ["tuning=1"])
+    with pytest.raises(ConfigError, match="section.key"):
+        apply_overrides(raw, ["tuning..weights=1"])
+    cfg = load_config("configs/physics.toml", ["tuning.weights.overshoot=3.5"])
+    assert cfg.tuning.weights.overshoot == 3.5 and cfg.tuning.weights.hunting == 10.0

@@ -110,12 +110,12 @@ def _gain_verdict(s: dict) -> dict:
     out = {}
     for metric, stat, label in CRITERIA:
         t, t0 = _value(s["tuned"], metric, stat), _value(s["tuned, k = 0"], metric, stat)
-        tol = GAIN_TIE * abs(t0) if np.isfinite(t0) else 0.0
         if stat is None:   # a failure rate: compared as counts of plants, and one plant's difference is no verdict
             n = max(1, s["tuned"]["n_scenarios"])
             c, c0 = round(t * n / 100.0), round(t0 * n / 100.0)
             d = c - c0 if abs(c - c0) > max(1, GAIN_TIE * c0) else 0
         else:
+            tol = GAIN_TIE * abs(t0) if np.isfinite(t0) else 0.0
             d = (t - t0) if abs(t - t0) > tol else 0.0
         out[label] = "better" if d < 0 else ("worse" if d > 0 else "the same (within 1 % or 1 plant)")
     return out

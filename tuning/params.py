@@ -28,13 +28,13 @@ import jax.numpy as jnp
 from ngmpc_jax.config import TUNABLE, TUNABLE_ALL, TuningConfig, check_fields, view
 from ngmpc_jax.design import Params
 
-__all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE"]
+__all__ = ["TuningSpace", "to_params", "to_theta", "TUNABLE", "OFF_AT_ZERO"]
 
 _LOG = ("k", "e_max", "R")
 _LINEAR = ("alpha", "deadband_mm", "u_comp_pwm")
 # The anti-hunting options may start at 0 (off) on their lower bound 0: the search then starts at this fraction of
 # the range inside it (3 um of dead band, 0.08 counts of compensation with the default bounds).
-_OFF_AT_ZERO = ("deadband_mm", "u_comp_pwm")
+OFF_AT_ZERO = ("deadband_mm", "u_comp_pwm")
 _OFF_START = 1e-3
 _MIN_GAP = 1e-4  # smallest pole spacing, as a fraction of the poles' interval
 
@@ -97,7 +97,7 @@ def to_theta(params: Params, space: TuningSpace) -> dict:
             theta[name] = log_unsquash(x, lo, hi)
         elif name in _LINEAR:
             frac = (x - lo) / (hi - lo)
-            if name in _OFF_AT_ZERO and lo == 0.0:   # a start of 0 (the option off) on the bound: just inside it
+            if name in OFF_AT_ZERO and lo == 0.0:   # a start of 0 (the option off) on the bound: just inside it
                 frac = jnp.where(x == 0.0, _OFF_START, frac)
             theta[name] = _logit(frac)
         else:

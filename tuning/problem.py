@@ -24,7 +24,7 @@ from ngmpc_jax.loop import LoopSpec
 from .batch import TuningBatch, make_batch
 from .objective import (ObjectiveSettings, Terms, aggregate, noise_gain, robust_radius, scenario_loss,
                         stability_penalty, stability_radii)
-from .params import _OFF_AT_ZERO, TuningSpace, to_params, to_theta
+from .params import OFF_AT_ZERO, TuningSpace, to_params, to_theta
 
 __all__ = ["TuningProblem", "make_problem", "objective_settings"]
 
@@ -150,12 +150,12 @@ def make_problem(cfg: Config, *, n_plants: int | None = None, seed: int | None =
         src = {"k": "nonlinear_gain.k", "e_max": "nonlinear_gain.e_max", "R": "mpc.R", "alpha": "mpc.alpha",
                "poles": "observer.poles", "deadband_mm": "anti_hunting.deadband_mm",
                "u_comp_pwm": "anti_hunting.u_comp_pwm"}[name]
-        if name in _OFF_AT_ZERO and lo == 0.0 and np.all(v == 0.0):
+        if name in OFF_AT_ZERO and lo == 0.0 and np.all(v == 0.0):
             continue   # the option's start is "off"; the search starts just inside the bound (params.to_theta)
         if np.any(v <= lo) or np.any(v >= hi):
             raise ConfigError(f"tuning.{name} bounds [{lo:g}, {hi:g}] must strictly contain the start "
                               f"{src} = {_show(v)}" + (" (a start of 0, off, needs a lower bound of 0)"
-                                                       if name in _OFF_AT_ZERO and np.all(v == 0.0) else ""))
+                                                       if name in OFF_AT_ZERO and np.all(v == 0.0) else ""))
     tuning_horizon(cfg)
     batch = make_batch(cfg, t.n_plants if n_plants is None else n_plants, t.seed if seed is None else seed)
     if steps is not None:

@@ -61,7 +61,8 @@ def _show(p) -> str:
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
-    """Return a copy of ``raw`` with ``section.key=VALUE`` overrides (VALUE in TOML syntax)."""
+    """Return a copy of ``raw`` with ``section.key=VALUE`` overrides (VALUE in TOML syntax); a sub-table's
+    key is ``section.table.key`` (``tuning.weights.overshoot=3``). ``raw`` is not changed."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
     for item in overrides:
         if "\n" in item or "\r" in item:
@@ -70,9 +71,9 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {item!r}: expected section.key=VALUE")
         lhs, rhs = item.split("=", 1)
         parts = lhs.strip().split(".")
-        if len(parts) != 2 or not all(parts):
-            raise ConfigError(f"--set {item!r}: the field must be section.key")
-        section, key = parts
+        if len(parts) < 2 or not all(p.strip() for p in parts):
+            raise ConfigError(f"--set {item!r}: the field must be section.key (or section.table.key)")
+        parts = [p.strip() for p in parts]
         try:
             table = tomllib.loads(f"v = {rhs.strip()}")
         except tomllib.TOMLDecodeError:
@@ -83,10 +84,14 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
         if set(table) != {"v"}:  # one value, nothing smuggled in after it
             raise ConfigError(f"--set {item!r}: VALUE must be a single TOML value")
         value = table["v"]
-        sec = out.setdefault(section, {})
-        if not isinstance(sec, dict):
-            raise ConfigError(f"--set {item!r}: {section} is not a section")
-        sec[key] = value
+        sec = out
+        for depth, name in enumerate(parts[:-1]):
+            sub = sec.get(name, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"--set {item!r}: {'.'.join(parts[:depth + 1])} is not a section")
+            sec[name] = sub = dict(sub) if depth else sub   # copied: the caller's tables stay as they were
+            sec = sub
+        sec[parts[-1]] = value
     return out
 
 
