@@ -237,9 +237,15 @@ def controller_params(cfg: Config, controller: str, gains_path: str | None = Non
         src = parse_config(load(gains_path)["config"], f"{gains_path} (its config)")
     else:
         src = load_config(gains_path)
-    if ctrl.certifiable and (src.mpc.N != cfg.mpc.N or src.mpc.Np != cfg.mpc.Np
-                             or len(src.observer.poles) != len(cfg.observer.poles)):
-        raise ConfigError(f"{gains_path}: mpc.N, mpc.Np and the number of observer poles must match {cfg.source}")
+    if ctrl.certifiable and len(src.observer.poles) != len(cfg.observer.poles):
+        raise ConfigError(f"{gains_path}: {len(src.observer.poles)} observer poles there but "
+                          f"{len(cfg.observer.poles)} in {cfg.source}: the gains are for another plant model")
+    horizons = [(k, getattr(src.mpc, k), getattr(cfg.mpc, k)) for k in ("N", "Np")
+                if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
+    if ctrl.certifiable and horizons:   # the horizons shape the design: static settings of this config's loop
+        raise ConfigError(f"{gains_path}: " + ", ".join(f"mpc.{k} is {a} there but {b} in {cfg.source}"
+                                                        for k, a, b in horizons)
+                          + " (run with " + " ".join(f"--set mpc.{k}={a}" for k, a, _ in horizons) + ")")
     if ctrl.certifiable:  # the switches are static settings of this config's loop: they must agree
         # An option off in the gains is the same option on at zero width here (deadband_mm and u_comp_pwm are
         # 0 where it is off, and zero widths change no bit), so such gains run as they are.

@@ -158,6 +158,22 @@ def test_gains_with_the_options_off_run_on_a_config_that_has_them_on(tmp_path):
         controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
 
 
+def test_gains_with_other_horizons_are_refused_naming_the_set_that_runs_them(tmp_path):
+    """A tuned file with another prediction (or control) horizon is refused, saying which, with what the
+    config has and the --set that runs the gains; with that --set they run, with their own R."""
+    from ngmpc_jax.experiment import controller_params
+
+    tuned = tmp_path / "tuned.toml"
+    text = PAPER.read_text()
+    assert text.count("Np = 20 ") == 1 and text.count("R = 0.1 ") == 1
+    tuned.write_text(text.replace("Np = 20 ", "Np = 100 ").replace("R = 0.1 ", "R = 2.5 "))
+    with pytest.raises(ConfigError, match=r"tuned.toml: mpc.Np is 100 there but 20 in .*paper.toml "
+                                          r"\(run with --set mpc.Np=100\)$"):
+        controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
+    p = controller_params(load_config(PAPER, ["mpc.Np=100"]), "ng-cmpc", str(tuned))
+    assert float(p.R) == 2.5
+
+
 @pytest.fixture(scope="module", params=[("freeze_comp", []), ("hold", RATE), ("comp", [])],
                 ids=["freeze_comp", "hold_rate_qp", "comp"])
 def bundle(request, tmp_path_factory):
