@@ -39,7 +39,8 @@ def _add_out(p: argparse.ArgumentParser, help: str, required: bool = True) -> No
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="TOML config file (see configs/paper.toml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config value (VALUE in TOML syntax); repeatable")
+                   help="override a config value (VALUE in TOML syntax; section.table.key for a sub-table "
+                        "such as tuning.weights); repeatable")
 
 
 def _build_parser() -> argparse.ArgumentParser:

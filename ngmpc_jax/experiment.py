@@ -240,24 +240,21 @@ def controller_params(cfg: Config, controller: str, gains_path: str | None = Non
     if ctrl.certifiable and len(src.observer.poles) != len(cfg.observer.poles):
         raise ConfigError(f"{gains_path}: {len(src.observer.poles)} observer poles there but "
                           f"{len(cfg.observer.poles)} in {cfg.source}: the gains are for another plant model")
-    horizons = [(k, getattr(src.mpc, k), getattr(cfg.mpc, k)) for k in ("N", "Np")
-                if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
-    if ctrl.certifiable and horizons:   # the horizons shape the design: static settings of this config's loop
-        raise ConfigError(f"{gains_path}: " + ", ".join(f"mpc.{k} is {a} there but {b} in {cfg.source}"
-                                                        for k, a, b in horizons)
-                          + " (run with " + " ".join(f"--set mpc.{k}={a}" for k, a, _ in horizons) + ")")
-    if ctrl.certifiable:  # the switches are static settings of this config's loop: they must agree
-        # An option off in the gains is the same option on at zero width here (deadband_mm and u_comp_pwm are
-        # 0 where it is off, and zero widths change no bit), so such gains run as they are.
+    if ctrl.certifiable:
+        # The horizons shape the design and the switches are static settings of this config's loop: they must
+        # agree. An option off in the gains is the same option on at zero width here (deadband_mm and
+        # u_comp_pwm are 0 where it is off, and zero widths change no bit), so such gains run as they are.
         show = lambda v: ("true" if v else "false") if isinstance(v, bool) else f"'{v}'"  # noqa: E731
-        bad = [(key, getattr(src.anti_hunting, key), getattr(cfg.anti_hunting, key))
-               for key in ("deadband", "friction_comp")
-               if getattr(src.anti_hunting, key) not in (getattr(cfg.anti_hunting, key), "off", False)]
+        bad = [(f"mpc.{k}", getattr(src.mpc, k), getattr(cfg.mpc, k), str(getattr(src.mpc, k)))
+               for k in ("N", "Np") if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
+        bad += [(f"anti_hunting.{k}", show(a), show(b), show(a).replace("'", '"'))
+                for k, a, b in ((k, getattr(src.anti_hunting, k), getattr(cfg.anti_hunting, k))
+                                for k in ("deadband", "friction_comp"))
+                if a not in (b, "off", False)]
         if bad:
-            raise ConfigError(f"{gains_path}: " + ", ".join(f"anti_hunting.{k} is {show(a)} there but {show(b)} in "
-                                                           f"{cfg.source}" for k, a, b in bad)
-                              + " (run with " + " ".join(f"--set anti_hunting.{k}={show(a).replace(chr(39), chr(34))}"
-                                                         for k, a, _ in bad) + ")")
+            raise ConfigError(f"{gains_path}: " + ", ".join(f"{k} is {a} there but {b} in {cfg.source}"
+                                                           for k, a, b, _ in bad)
+                              + " (run with " + " ".join(f"--set {k}={v}" for k, _, _, v in bad) + ")")
     return ctrl.params(src)
 
 

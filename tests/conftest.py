@@ -64,6 +64,9 @@ SLOW_CASES = {
     # forward mode: test_planted_parameters_are_recovered; reverse mode against central differences:
     # test_objective_gradient_matches_central_differences_full_horizon, test_tuning_pieces
     "tests/test_tuning.py::test_forward_and_reverse_gradients_agree",
+    # the two heaviest enumerations (98 s and 33 s of the default suite): the other six shapes stay
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[1-15-None]",
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[4-3-None]",
 }
 
 

@@ -172,6 +172,12 @@ def test_gains_with_other_horizons_are_refused_naming_the_set_that_runs_them(tmp
         controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
     p = controller_params(load_config(PAPER, ["mpc.Np=100"]), "ng-cmpc", str(tuned))
     assert float(p.R) == 2.5
+    both = tmp_path / "both.toml"   # a horizon and an option at once: one message, every --set that runs them
+    both.write_text(PHYSICS.read_text().replace("Np = 20 ", "Np = 100 "))
+    with pytest.raises(ConfigError, match=r"both.toml: mpc.Np is 100 there but 20 in .*, anti_hunting.deadband is "
+                                          r"'freeze' there but 'off' in .*\(run with --set mpc.Np=100 --set "
+                                          r'anti_hunting.deadband="freeze" --set anti_hunting.friction_comp=true\)$'):
+        controller_params(load_config(PAPER), "ng-cmpc", str(both))
 
 
 @pytest.fixture(scope="module", params=[("freeze_comp", []), ("hold", RATE), ("comp", [])],

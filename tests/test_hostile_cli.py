@@ -429,6 +429,13 @@ def test_set_value_must_be_one_line(capsys, no_work, item):
     refused(*run(capsys, "design", PAPER, "--set", item)[::2], "--set 'mpc.R=0.1")
 
 
+@pytest.mark.parametrize("item", ["perturbations.gain.dist=[1]", "perturbations.gain.dist={x=1}",
+                                  "perturbations.gain={dist=[1]}"])
+def test_a_distribution_kind_that_is_not_a_word(capsys, no_work, item):
+    """A list or table as a family's dist was a TypeError traceback (unhashable), not one line."""
+    refused(*run(capsys, "design", PAPER, "--set", item)[::2], "perturbations.gain.dist must be one of fixed")
+
+
 def test_overflowing_plant_one_line_no_warnings():
     p = subprocess.run([sys.executable, "-m", "ngmpc_cli", "design", str(PAPER), "--set", "plant.Cp=[1e308, 0, 0]"],
                        capture_output=True, text=True, cwd=ROOT)

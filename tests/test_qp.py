@@ -353,11 +353,8 @@ def test_the_same_answer_at_every_batch_size(stride):
     assert z0.shape == (0, 3) and s0.status.shape == (0,) and s0.slots.shape == (0, 3)
 
 
-@pytest.mark.parametrize("N, m, rates", [(3, 3, None), (2, 3, None), (3, 2, None), (2, 2, (-10.0, 10.0)),
-                                          (3, 2, (-30.0, 40.0)), (1, 3, None),
-                                          # the two heaviest (98 s and 33 s of the default suite's 15 min): slow
-                                          pytest.param(4, 3, None, marks=pytest.mark.slow),
-                                          pytest.param(1, 15, None, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("N, m, rates", [(3, 3, None), (2, 3, None), (4, 3, None), (3, 2, None), (2, 2, (-10.0, 10.0)),
+                                          (3, 2, (-30.0, 40.0)), (1, 3, None), (1, 15, None)])
 def test_the_enumerated_active_set_is_the_searchs(N, m, rates):
     """Where the rollout enumerates the active sets (``qp.enumerates``: 27 or fewer), it finds one
     on hostile instances (a quarter with u(k-1) at a limit, so rows through the origin; alpha

@@ -172,7 +172,7 @@ def test_grads_of_rollout_loss_in_k_emax_R(paper_cfg, paper_design):
 def test_results_do_not_depend_on_the_device_count(tmp_path):
     """Regression: a batch of 3 on 2 devices (B equals the plant's dimension 3). Under
     closed_loop.MIN_SHARD scenarios a device it stays on one device; the sharded path is checked by
-    test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant."""
+    test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant (slow)."""
     import json
     import os
     import subprocess
@@ -191,7 +191,7 @@ def test_results_do_not_depend_on_the_device_count(tmp_path):
     assert outs[0] == outs[1]
 
 
-@pytest.mark.slow  # 66 s (two processes, the QP in the scan); test_results_do_not_depend_on_the_device_count stays
+@pytest.mark.slow  # 66 s, nearly all compiling (450 samples took as long); the only sharded QP-in-scan check: CI's slow pass
 def test_the_sharded_qp_loop_equals_one_device_on_a_stick_slip_plant():
     """n_constrained 3 (the QP's while loops in the scan), float32, the physics plant (stick-slip)
     with perturbed rigs and a three-step profile, over 2 host devices: every stored command bit

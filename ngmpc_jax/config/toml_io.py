@@ -2,7 +2,7 @@
 
 * :func:`load_config`: read (one-line errors for a missing file, a directory, text that is not
   UTF-8, a file too large, a TOML syntax error), override, validate;
-* :func:`apply_overrides`: ``section.key=VALUE`` (``--set``);
+* :func:`apply_overrides`: ``section.key=VALUE`` and ``section.table.key=VALUE`` (``--set``);
 * :func:`config_to_dict` and :func:`config_to_toml`: a validated config as a TOML-ready dict or text;
 * :func:`replace`: a validated config with values changed by dotted keys, validated again:
   the one way to edit a config (``config -> dict -> edit -> parse``).

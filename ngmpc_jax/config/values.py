@@ -178,7 +178,7 @@ def _distribution(field: str, v: Any, lower: float, integer: bool) -> Distributi
     if not isinstance(v, dict):
         return Distribution("fixed", value=bounded(field, v))
     kind = v.get("dist", "fixed")
-    if kind not in DISTRIBUTIONS:
+    if not isinstance(kind, str) or kind not in DISTRIBUTIONS:   # a list or table would not even hash
         raise ConfigError(f"{field}.dist must be one of {', '.join(DISTRIBUTIONS)}, got {_fmt(kind)}")
     for key in v:
         if key != "dist" and key not in DISTRIBUTIONS[kind]:
