@@ -64,9 +64,19 @@ SLOW_CASES = {
     # forward mode: test_planted_parameters_are_recovered; reverse mode against central differences:
     # test_objective_gradient_matches_central_differences_full_horizon, test_tuning_pieces
     "tests/test_tuning.py::test_forward_and_reverse_gradients_agree",
-    # the two heaviest enumerations (98 s and 33 s of the default suite): the other six shapes stay
+    # The enumerations against the search (98, 33, 28, 21, 19 and 19 s of the default suite): N 1 and
+    # rate limits (1-3-None, 3-2-rates5) stay, the rest run in the slow pass
     "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[1-15-None]",
     "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[4-3-None]",
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[3-3-None]",
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[2-3-None]",
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[3-2-None]",
+    "tests/test_qp.py::test_the_enumerated_active_set_is_the_searchs[2-2-rates4]",
+    # float32 accuracy: rate limits at N 3 and N 1 stay
+    "tests/test_qp.py::test_float32_accuracy_of_the_solver[False-3]",
+    # hostile instances against enumeration: the rate-limited shapes and N 3, m 1 stay
+    "tests/test_qp.py::test_exact_on_hostile_instances_against_enumeration[3-7-None]",
+    "tests/test_qp.py::test_exact_on_hostile_instances_against_enumeration[3-3-None]",
 }
 
 
