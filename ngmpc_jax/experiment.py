@@ -247,10 +247,10 @@ def controller_params(cfg: Config, controller: str, gains_path: str | None = Non
         show = lambda v: ("true" if v else "false") if isinstance(v, bool) else f"'{v}'"  # noqa: E731
         bad = [(f"mpc.{k}", getattr(src.mpc, k), getattr(cfg.mpc, k), str(getattr(src.mpc, k)))
                for k in ("N", "Np") if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
-        bad += [(f"anti_hunting.{k}", show(a), show(b), show(a).replace("'", '"'))
-                for k, a, b in ((k, getattr(src.anti_hunting, k), getattr(cfg.anti_hunting, k))
-                                for k in ("deadband", "friction_comp"))
-                if a not in (b, "off", False)]
+        for k in ("deadband", "friction_comp"):
+            a, b = getattr(src.anti_hunting, k), getattr(cfg.anti_hunting, k)
+            if a not in (b, "off", False):
+                bad.append((f"anti_hunting.{k}", show(a), show(b), show(a).replace("'", '"')))
         if bad:
             raise ConfigError(f"{gains_path}: " + ", ".join(f"{k} is {a} there but {b} in {cfg.source}"
                                                            for k, a, b, _ in bad)

@@ -205,3 +205,7 @@ def test_set_reaches_a_sub_table_and_leaves_the_raw_tables_alone():
         apply_overrides(raw, ["tuning..weights=1"])
     cfg = load_config("configs/physics.toml", ["tuning.weights.overshoot=3.5"])
     assert cfg.tuning.weights.overshoot == 3.5 and cfg.tuning.weights.hunting == 10.0
+    # replace() walks dotted keys the same way
+    assert replace(cfg, {"tuning.weights.overshoot": 2.0}).tuning.weights.overshoot == 2.0
+    with pytest.raises(ConfigError, match=r"^mpc\.R\.x: mpc\.R is not a table$"):
+        replace(cfg, {"mpc.R.x": 1.0})

@@ -63,17 +63,16 @@ def _show(p) -> str:
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     """Return a copy of ``raw`` with ``section.key=VALUE`` overrides (VALUE in TOML syntax); a sub-table's
     key is ``section.table.key`` (``tuning.weights.overshoot=3``). ``raw`` is not changed."""
-    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    out = dict(raw)   # _set_dotted copies each table it enters
     for item in overrides:
         if "\n" in item or "\r" in item:
             raise ConfigError(f"--set {item!r}: the value must be one line (a single TOML value)")
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected section.key=VALUE")
         lhs, rhs = item.split("=", 1)
-        parts = lhs.strip().split(".")
-        if len(parts) < 2 or not all(p.strip() for p in parts):
+        parts = [p.strip() for p in lhs.split(".")]
+        if len(parts) < 2 or not all(parts):
             raise ConfigError(f"--set {item!r}: the field must be section.key (or section.table.key)")
-        parts = [p.strip() for p in parts]
         try:
             table = tomllib.loads(f"v = {rhs.strip()}")
         except tomllib.TOMLDecodeError:
@@ -83,16 +82,21 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {lhs.strip()}: the value is nested too deeply") from None
         if set(table) != {"v"}:  # one value, nothing smuggled in after it
             raise ConfigError(f"--set {item!r}: VALUE must be a single TOML value")
-        value = table["v"]
-        sec = out
-        for depth, name in enumerate(parts[:-1]):
-            sub = sec.get(name, {})
-            if not isinstance(sub, dict):
-                raise ConfigError(f"--set {item!r}: {'.'.join(parts[:depth + 1])} is not a section")
-            sec[name] = sub = dict(sub) if depth else sub   # copied: the caller's tables stay as they were
-            sec = sub
-        sec[parts[-1]] = value
+        _set_dotted(out, parts, table["v"], lambda path: f"--set {item!r}: {path} is not a section")
     return out
+
+
+def _set_dotted(raw: dict, parts: list[str], value: Any, not_a_table) -> None:
+    """``raw[p0][p1]...[pn] = value``, creating missing tables and copying each one on the way, so that
+    tables shared with the caller are not changed; ``not_a_table(path)`` is the message where a part of
+    the path holds a value, not a table."""
+    table = raw
+    for i, part in enumerate(parts[:-1]):
+        sub = table.get(part, {})
+        if not isinstance(sub, dict):
+            raise ConfigError(not_a_table(".".join(parts[:i + 1])))
+        table[part] = table = dict(sub)
+    table[parts[-1]] = value
 
 
 def config_to_dict(cfg: Config) -> dict:
@@ -156,10 +160,5 @@ def replace(cfg: Config, edits: dict[str, Any]) -> Config:
             raise ConfigError(f"{dotted}: expected section.key")
         if parts[0] not in SECTIONS:
             raise ConfigError(f"{dotted}: unknown section [{parts[0]}] (known: {', '.join(SECTIONS)})")
-        table = raw.setdefault(parts[0], {})
-        for i, part in enumerate(parts[1:-1], 1):
-            table = table.setdefault(part, {})
-            if not isinstance(table, dict):
-                raise ConfigError(f"{dotted}: {'.'.join(parts[:i + 1])} is not a table")
-        table[parts[-1]] = _plain(value)
+        _set_dotted(raw, parts, _plain(value), lambda path: f"{dotted}: {path} is not a table")
     return parse_config(raw, source=cfg.source)
