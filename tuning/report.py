@@ -101,6 +101,8 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
     L = [f"# Tuning report: {cfg_source}", ""]
     L += [_method_line(out) + (" **No certified iterate was found; the start gains are kept.**" if out.fell_back
                                else ""), ""]
+    if out.batches:
+        L += _batches_md(out) + [""]
     L += ["## Parameters", ""] + _params_table(out) + [""]
     L += ["## Objective on the training batch", "",
           "| term | start | tuned | meaning |", "|---|---|---|---|"]
@@ -141,9 +143,35 @@ def report_md(out: TuneOutcome, cfg_source: str) -> str:
           f"| **certified** | {c0['certified']} | **{c1['certified']}** | |", "",
           "## Time", "",
           f"setup {t['setup_s']:.1f} s, compile {t['compile_s']:.1f} s, optimise {t['optimise_s']:.1f} s, "
-          f"certify {t['certify_s']:.1f} s, held-out Monte Carlo {t['holdout_s']:.1f} s; total {t['total_s']:.1f} s "
-          f"on {t['devices']} device(s).", ""]
+          f"certify {t['certify_s']:.1f} s, held-out Monte Carlo {t['holdout_s']:.1f} s"
+          + (f", {t['batches']} searches, validation Monte Carlo {t['validation_s']:.1f} s" if out.batches else "")
+          + f"; total {t['total_s']:.1f} s on {t['devices']} device(s).", ""]
     return "\n".join(L)
+
+
+def _batches_md(out: TuneOutcome) -> list[str]:
+    """The ``tuning.batches`` searches and the validation Monte Carlo that chose among them."""
+    cfg = out.tuned_config
+    t = cfg.tuning
+    fr = ""
+    if cfg.plant.kind == "physics":
+        fr = {"lugre": "LuGre friction, ", "exact": "exact stick/slip friction, "}[t.batch_friction]
+    kept = next(r for r in out.batches if r["kept"])
+    L = ["## Searches", "",
+         f"{len(out.batches)} searches (`tuning.batches`), each on its own batch of {t.n_plants} perturbed plants and "
+         f"with its own search seed. Each one's gains ran on a validation Monte Carlo of {t.validation_n} other plants "
+         f"(seed {t.validation_seed}, {fr}real quantisers, every distance); the gains that fail on the fewest are kept "
+         f"(ties: the lower settling p95): the batch of `tuning.seed = {kept['seed']}`. Training objectives of "
+         "different batches are not comparable. The held-out Monte Carlo below runs yet other plants "
+         f"(seed {t.holdout_seed}), which the choice never saw.", "",
+         "| batch seed | training objective | validation failures | of which hunting | validation settling p95 [s] | kept |",
+         "|---|---|---|---|---|---|"]
+    for r in out.batches:
+        ts = r["validation_settling_p95_s"]
+        L.append(f"| {r['seed']} | {r['objective']:.6g}{' (fell back)' if r['fell_back'] else ''} | "
+                 f"{100 * r['validation_failure_rate']:.2f} % | {r['validation_failures'].get('hunting', 0)} | "
+                 f"{_fmt(ts)} | {'**yes**' if r['kept'] else ''} |")
+    return L
 
 
 def _method_line(out: TuneOutcome) -> str:
@@ -182,6 +210,10 @@ def summary_line(out: TuneOutcome, out_dir: str) -> str:
     t = out.timing
     how = (f"{t['steps_run']} steps" if out.population is None else
            f"{out.population.generations} generations" + (f" + {t['steps_run']} steps" if t["method"] == "hybrid" else ""))
+    if out.batches:
+        kept = next(r for r in out.batches if r["kept"])
+        how += (f", best of {len(out.batches)} batches on {out.tuned_config.tuning.validation_n} validation plants: "
+                f"seed {kept['seed']}")
     s = (f"Tuned {', '.join(out.names)} ({t.get('method', 'gradient')}: {how}, {t['total_s']:.0f} s): robust "
          f"objective {o0:.4g} -> {o1:.4g} ({100 * (o1 - o0) / o0:+.1f} %); ")
     if out.before is not None:
@@ -203,6 +235,8 @@ def tune_summary(out: TuneOutcome) -> dict:
          "certification": out.certification, "timing": out.timing, "fell_back": out.fell_back}
     if out.before is not None:
         d["holdout"] = {"start": out.before["montecarlo"], "tuned": out.after["montecarlo"]}
+    if out.batches:
+        d["batches"] = out.batches
     if out.generalisation is not None:
         g = out.generalisation
         d["generalisation"] = {"n": g["n"], "seed": g["seed"], "ood_seed": g["ood_seed"], "ood_factor": g["ood_factor"],

@@ -28,7 +28,7 @@ from .problem import TuningProblem, make_problem
 from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
 
 __all__ = ["TuneOutcome", "tune", "run_tuner", "certify", "cmpc_config", "with_params", "optimiser_settings",
-           "evaluate"]
+           "evaluate", "choose_batch", "validation_config"]
 
 
 def optimiser_settings(cfg: Config) -> OptimiserSettings:
@@ -85,6 +85,7 @@ class TuneOutcome:
     param_history: np.ndarray     # (steps, restarts, len(names)) physical values per step
     population: object = None     # the population search (tuning.method population or hybrid), else None
     generalisation: dict | None = None  # tuning.generalisation: held-out and widened plants, three gain sets
+    batches: list | None = None   # tuning.batches > 1: one row per search (choose_batch), the kept one marked
 
 
 def _terms(fn, prob: TuningProblem, p: Params) -> dict:
@@ -187,19 +188,104 @@ def _population_as_result(pop, theta0: dict) -> TuneResult:
                       compile_s=pop.compile_s, wall_s=pop.wall_s, mode="population")
 
 
-def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=None) -> TuneOutcome:
-    """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes (none by default)."""
-    log = log or (lambda msg: None)
+@dataclasses.dataclass
+class _Search:
+    """One of ``tuning.batches`` searches: its config (``tuning.seed`` its own), problem and result."""
+
+    seed: int
+    cfg: Config
+    prob: TuningProblem
+    res: TuneResult
+    pop: object
+    fell_back: bool
+    tuned: Params
+    setup_s: float
+
+
+def _search(cfg: Config, seed: int, *, progress: bool, log) -> _Search:
+    c = cfg if seed == cfg.tuning.seed and cfg.tuning.batches == 1 else replace(
+        cfg, {"tuning.seed": seed, "tuning.batches": 1})
     t0 = time.perf_counter()
-    prob = make_problem(cfg)
-    t_setup = time.perf_counter() - t0
-    res, pop = run_tuner(prob, cfg, progress=progress)
+    prob = make_problem(c)
+    setup_s = time.perf_counter() - t0
+    res, pop = run_tuner(prob, c, progress=progress)
     if res.stopped_early:
-        log(f"tune: stopped after {res.steps_run} of {cfg.tuning.steps} steps: no restart improved by "
-            f"{cfg.tuning.rel_tol:g} (relative) in {cfg.tuning.patience} steps")
+        log(f"tune: stopped after {res.steps_run} of {c.tuning.steps} steps: no restart improved by "
+            f"{c.tuning.rel_tol:g} (relative) in {c.tuning.patience} steps")
     fell_back = not math.isfinite(res.loss)
     tuned = prob.base if fell_back else prob.params(res.theta)
     tuned = Params(*(None if x is None else np.asarray(x, np.float64) for x in tuned))
+    return _Search(seed, c, prob, res, pop, fell_back, tuned, setup_s)
+
+
+def validation_config(cfg: Config) -> Config:
+    """The validation Monte Carlo's config: on the physics plant the batch's friction
+    (``tuning.batch_friction``: exact stick/slip where the search ran it), no envelope."""
+    sets = {"montecarlo.envelope_scenarios": 0}
+    if cfg.plant.kind == "physics":
+        sets["physics_plant.friction"] = cfg.tuning.batch_friction
+    return replace(cfg, sets)
+
+
+def choose_batch(cfg: Config, searches: list, *, progress: bool = False, log=None) -> tuple[int, list[dict]]:
+    """The search whose gains fail on the fewest of ``tuning.validation_n`` plants from
+    ``tuning.validation_seed`` (ties: the lower settling-time p95), and one row per search.
+
+    A batch of ``tuning.n_plants`` plants can mislead a search (on the physics plant, batch seed 2
+    gave gains that hunt on 9.8 % of 2000 held-out rigs, seeds 1 and 3 on 2.6 and 0.8 %:
+    docs/physics-plant.md), and the training objectives of different batches are not comparable;
+    a larger Monte Carlo of other plants tells the searches apart. It is not the held-out one
+    (``tuning.holdout_seed``), which stays unseen by the choice.
+    """
+    from .montecarlo import run_montecarlo, summarise
+
+    log = log or (lambda msg: None)
+    t = cfg.tuning
+    vcfg = validation_config(cfg)
+    rows = []
+    for s in searches:
+        mc = run_montecarlo(with_params(vcfg, s.tuned), s.tuned, t.validation_n, t.validation_seed,
+                            progress=progress, log=lambda m: None)
+        m = summarise(mc, controller="ng-cmpc", config=cfg.source, package_version="")
+        ts95 = m["metrics"]["settling_time_s"]["p95"]
+        rows.append({"seed": s.seed, "objective": float(s.res.loss), "fell_back": s.fell_back,
+                     "validation_failure_rate": m["failure_rate"], "validation_failures": m["failures"],
+                     "validation_settling_p95_s": ts95, "validation_wall_s": mc.wall_s})
+        log(f"tune: batch seed {s.seed}: gains fail on {100 * m['failure_rate']:.2f} % of {t.validation_n} validation "
+            f"plants (hunting {m['failures'].get('hunting', 0)}), settling p95 "
+            f"{'-' if ts95 is None else f'{ts95:.3f}'} s")
+    key = lambda r: (r["validation_failure_rate"], math.inf if r["validation_settling_p95_s"] is None  # noqa: E731
+                     else r["validation_settling_p95_s"])
+    best = min(range(len(rows)), key=lambda i: key(rows[i]))
+    for i, r in enumerate(rows):
+        r["kept"] = i == best
+    return best, rows
+
+
+def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=None) -> TuneOutcome:
+    """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes (none by default).
+
+    With ``tuning.batches`` > 1, one search per batch seed (``tuning.seed``, ``seed + 1``, ...)
+    and :func:`choose_batch` keeps one; the outcome's objective, history and population are that
+    search's, and ``batches`` lists them all."""
+    log = log or (lambda msg: None)
+    t0 = time.perf_counter()
+    seeds = [cfg.tuning.seed + i for i in range(cfg.tuning.batches)]
+    searches = []
+    for i, seed in enumerate(seeds):
+        if len(seeds) > 1:
+            log(f"tune: search {i + 1} of {len(seeds)}, on the batch of tuning.seed = {seed}")
+        searches.append(_search(cfg, seed, progress=progress, log=log))
+    batches = None
+    t_val = 0.0
+    k = 0
+    if len(searches) > 1:
+        tv = time.perf_counter()
+        k, batches = choose_batch(cfg, searches, progress=progress, log=log)
+        t_val = time.perf_counter() - tv
+        log(f"tune: kept the search on the batch of tuning.seed = {searches[k].seed}")
+    chosen = searches[k]
+    prob, res, pop, fell_back, tuned = chosen.prob, chosen.res, chosen.pop, chosen.fell_back, chosen.tuned
     t1 = time.perf_counter()
     cert0 = certify(cfg, prob.base)
     cert = certify(cfg, tuned)
@@ -223,12 +309,15 @@ def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, l
     R = int(np.shape(res.history[0]["loss"])[0])
     cols = [np.asarray(getattr(phys, n), np.float64).reshape(len(res.history), R, -1) for n in prob.space.tuned]
     param_history = np.concatenate(cols, axis=-1)
-    timing = {"setup_s": t_setup, "compile_s": res.compile_s, "optimise_s": res.wall_s - res.compile_s,
+    compile_s = sum(s.res.compile_s for s in searches)
+    timing = {"setup_s": sum(s.setup_s for s in searches), "compile_s": compile_s,
+              "optimise_s": sum(s.res.wall_s for s in searches) - compile_s,
               "certify_s": t_cert, "holdout_s": t_eval, "total_s": time.perf_counter() - t0,
               "steps_run": res.steps_run, "gradient_mode": res.mode, "devices": len(jax.devices()),
-              "method": cfg.tuning.method}
+              "method": cfg.tuning.method, "batches": len(searches), "validation_s": t_val}
     if pop is not None:
-        timing.update(population_s=pop.wall_s, population_compile_s=pop.compile_s, generations=pop.generations,
-                      evaluations=pop.evaluations)
+        timing.update(population_s=sum(s.pop.wall_s for s in searches),
+                      population_compile_s=sum(s.pop.compile_s for s in searches), generations=pop.generations,
+                      evaluations=sum(s.pop.evaluations for s in searches))
     return TuneOutcome(prob.base, tuned, tuned_cfg, res, obj0, obj1, cert0, cert, before, after,
-                       param_columns(prob), timing, fell_back, param_history, pop, general)
+                       param_columns(prob), timing, fell_back, param_history, pop, general, batches)

@@ -119,6 +119,20 @@ def _seeds_differ(s, c):
     if s["holdout_seed"] == s["seed"]:
         raise ConfigError(f"tuning.holdout_seed must differ from tuning.seed ({s['seed']}): "
                           "the held-out Monte Carlo must use draws the tuner never saw")
+    batches = s["batches"]
+    if batches > 1:   # the seeds of the batches: seed, seed + 1, ... (the validation only runs with several)
+        seeds = range(s["seed"], s["seed"] + batches)
+        if seeds[-1] > 2**32 - 1:
+            raise ConfigError(f"tuning.seed = {s['seed']} with tuning.batches = {batches}: the last batch's seed "
+                              f"{seeds[-1]} is past 2^32 - 1")
+        for key in ("holdout_seed", "validation_seed"):
+            if s[key] in seeds:
+                raise ConfigError(f"tuning.{key} = {s[key]} is the seed of one of the tuning.batches = {batches} "
+                                  f"batches (tuning.seed {s['seed']} to {seeds[-1]}): its Monte Carlo must use draws "
+                                  "the tuner never saw")
+        if s["validation_seed"] == s["holdout_seed"]:
+            raise ConfigError(f"tuning.validation_seed must differ from tuning.holdout_seed ({s['holdout_seed']}): "
+                              "the held-out Monte Carlo must not be the one that chose the gains")
 
 
 def _batch_friction(s, c):

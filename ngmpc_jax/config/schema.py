@@ -385,6 +385,13 @@ class TuningConfig:
     seed: int = field(default=1, metadata=meta(_SEED, "", "seed of the batch and the restarts"))
     holdout_seed: int = field(default=1000, metadata=meta(_SEED, "", "seed of the held-out Monte Carlo"))
     holdout_n: int = field(default=1000, metadata=meta("[1, 10000000]", "", "held-out Monte Carlo scenarios"))
+    batches: int = field(default=1, metadata=meta("[1, 64]", "", "independent searches, each on its own batch and "
+                         "search seed (tuning.seed, seed + 1, ...); with more than one, the gains that fail on the fewest "
+                         "of tuning.validation_n plants from tuning.validation_seed are kept (a batch of n_plants can "
+                         "mislead the search: README, Tuning; NG-CMPC and CMPC: PI and PFC-O tune once)"))
+    validation_n: int = field(default=500, metadata=meta("[1, 10000000]", "", "validation Monte Carlo scenarios "
+                              "that choose among tuning.batches searches (the batch's friction, real quantisers)"))
+    validation_seed: int = field(default=2000, metadata=meta(_SEED, "", "seed of the validation Monte Carlo"))
     dtype: str = field(default="float64", metadata=meta(("float32", "float64"), "", "controller arithmetic"))
     checkpoint_every: int = field(default=10, metadata=meta("[0, 100000]", "samples", "checkpointed scan blocks"))
     duration_s: float | None = field(default=None, metadata=meta(
