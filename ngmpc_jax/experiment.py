@@ -242,11 +242,14 @@ def controller_params(cfg: Config, controller: str, gains_path: str | None = Non
                           f"{len(cfg.observer.poles)} in {cfg.source}: the gains are for another plant model")
     if ctrl.certifiable:
         # The horizons shape the design and the switches are static settings of this config's loop: they must
-        # agree. An option off in the gains is the same option on at zero width here (deadband_mm and
-        # u_comp_pwm are 0 where it is off, and zero widths change no bit), so such gains run as they are.
+        # agree. So must the constraint horizon: gains tuned with n_constrained = 1 (alpha 0.76) and run with 3
+        # never start the 150 mm step on configs/physics.toml (the QP moves the effort past the constrained
+        # samples; piqp's controller agrees: README, Constraints). An option off in the gains is the same option
+        # on at zero width here (deadband_mm and u_comp_pwm are 0 where it is off, and zero widths change no
+        # bit), so such gains run as they are.
         show = lambda v: ("true" if v else "false") if isinstance(v, bool) else f"'{v}'"  # noqa: E731
         bad = [(f"mpc.{k}", getattr(src.mpc, k), getattr(cfg.mpc, k), str(getattr(src.mpc, k)))
-               for k in ("N", "Np") if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
+               for k in ("N", "Np", "n_constrained") if getattr(src.mpc, k) != getattr(cfg.mpc, k)]
         for k in ("deadband", "friction_comp"):
             a, b = getattr(src.anti_hunting, k), getattr(cfg.anti_hunting, k)
             if a not in (b, "off", False):

@@ -180,6 +180,62 @@ def test_gains_with_other_horizons_are_refused_naming_the_set_that_runs_them(tmp
         controller_params(load_config(PAPER), "ng-cmpc", str(both))
 
 
+def test_gains_with_another_constraint_horizon_are_refused(tmp_path):
+    """n_constrained shapes the controller as the horizons do. Slow Laguerre functions (alpha 0.763, R 0.173:
+    the tuned gains of configs/physics.toml) with n_constrained = 3 start a 150 mm step by driving the wrong way:
+    the QP puts the third sample on its limit and the effort past the constrained samples, where the
+    unconstrained optimum grows to 2700 counts. The first command against brute-force enumeration of the
+    QP's active sets (from the Laguerre functions directly), in the JAX loop and the real-time controller."""
+    import itertools
+
+    import numpy as np
+
+    from ngmpc_jax import controllers
+    from ngmpc_jax.experiment import controller_params, simulate
+    from ngmpc_jax.model import plant_from_config
+    from ngmpc_jax.nonlinear_gain import scaled_error
+    from ngmpc_jax.realtime import RealtimeController
+
+    tuned = tmp_path / "tuned.toml"
+    text = PHYSICS.read_text()
+    assert text.count("alpha = 0.1 ") == 1 and text.count("R = 0.1 ") == 1
+    tuned.write_text(text.replace("alpha = 0.1 ", "alpha = 0.763 ").replace("R = 0.1 ", "R = 0.173 "))
+    with pytest.raises(ConfigError, match=r"tuned.toml: mpc.n_constrained is 1 there but 3 in .*physics.toml "
+                                          r"\(run with --set mpc.n_constrained=1\)$"):
+        controller_params(load_config(PHYSICS, ["mpc.n_constrained=3"]), "ng-cmpc", str(tuned))
+
+    cfg = load_config(tuned, ["mpc.n_constrained=3", "experiment.duration_s=0.2"])
+    ctrl = controllers.get("ng-cmpc")
+    params, static = ctrl.params(cfg), ctrl.static(cfg)
+    d = ctrl.design(params, static, plant_from_config(cfg.plant), cfg.plant.Ts)
+    Al, L0 = np.asarray(d.Al), np.asarray(d.L0).reshape(-1)
+    Ls = [np.linalg.matrix_power(Al, i) @ L0 for i in range(8)]
+    rows = np.array([np.sum(Ls[:i + 1], axis=0) for i in range(8)])    # u(k + i) - u(k - 1) per unit eta
+    H, Psi = np.asarray(d.Omega), np.asarray(d.Psi)
+    xs = np.zeros(Psi.shape[1])
+    xs[-1] = scaled_error(-150.0, float(params.k), float(params.e_max), np)    # observer at rest, r = 150 mm
+    f = Psi @ xs
+    G, h = np.vstack([rows[:3], -rows[:3]]), np.full(6, 255.0)
+    best = None
+    for n in range(4):
+        for S in map(list, itertools.combinations(range(6), n)):
+            if any(a + 3 in S for a in S):
+                continue   # a sample at both of its limits: no solution
+            K = np.block([[2 * H, G[S].T], [G[S], np.zeros((n, n))]])
+            eta = np.linalg.solve(K, np.r_[-2 * f, h[S]])[:3]
+            if np.all(G @ eta <= h + 1e-9) and (best is None or eta @ H @ eta + 2 * f @ eta < best[0]):
+                best = (eta @ H @ eta + 2 * f @ eta, eta)
+    u_bf = rows @ best[1]
+    assert u_bf[0] < -100.0 and u_bf[2] == pytest.approx(255.0) and u_bf[7] > 1000.0   # the wrong way first
+    assert rows[7] @ np.linalg.solve(H, -f) > 2000.0                                  # unconstrained: far past
+    out = simulate(cfg, distances_mm=[150.0], trajectories=True)["results"][0]
+    assert out["u_pwm"][0] == pytest.approx(u_bf[0], abs=1e-6)
+    rt = RealtimeController.from_design(d, params, static)
+    assert rt.step(0.0, 150.0) == pytest.approx(u_bf[0], abs=1e-6)
+    full = load_config(tuned, ["experiment.duration_s=0.2"])          # its own n_constrained = 1: full drive
+    assert simulate(full, distances_mm=[150.0], trajectories=True)["results"][0]["u_pwm"][0] == 255.0
+
+
 @pytest.fixture(scope="module", params=[("freeze_comp", []), ("hold", RATE), ("comp", [])],
                 ids=["freeze_comp", "hold_rate_qp", "comp"])
 def bundle(request, tmp_path_factory):

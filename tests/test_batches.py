@@ -49,28 +49,57 @@ def test_the_validation_runs_the_batch_friction():
     assert validation_config(ng.load_config(PAPER)).plant == ng.load_config(PAPER).plant
 
 
-def test_the_kept_search_is_the_single_batch_tune_of_its_seed():
-    cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=2"])
+def test_the_kept_search_is_the_single_batch_tune_of_its_seed(monkeypatch):
+    """The search the validation prefers is the one whose gains, objective and report come out, and it is
+    the one-batch tune of its seed bit for bit. The validation's failure rate is made to prefer the second
+    search (at this size every search fails on every validation plant: a tie keeps the first)."""
+    import tuning.tune as T
+    from tuning.report import report_md, summary_line, tune_summary
+
+    real = T.validate
+
+    def prefer_seed_2(cfg, search, **kw):
+        row = real(cfg, search, **kw)
+        return {**row, "validation_failure_rate": 0.0 if search.seed == 2 else 1.0}
+
+    monkeypatch.setattr(T, "validate", prefer_seed_2)
+    cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=3"])
     out = tune(cfg, progress=False, evaluate_holdout=False)
-    assert [r["seed"] for r in out.batches] == [1, 2] and sum(r["kept"] for r in out.batches) == 1
-    kept = next(r for r in out.batches if r["kept"])
-    others = [r for r in out.batches if not r["kept"]]
-    assert all(kept["validation_failure_rate"] <= r["validation_failure_rate"] for r in others)
-    one = tune(replace(cfg, {"tuning.batches": 1, "tuning.seed": kept["seed"]}), progress=False,
-               evaluate_holdout=False)
+    assert [r["seed"] for r in out.batches] == [1, 2, 3] and [r["kept"] for r in out.batches] == [False, True, False]
+    monkeypatch.setattr(T, "validate", real)
+    one = tune(replace(cfg, {"tuning.batches": 1, "tuning.seed": 2}), progress=False, evaluate_holdout=False)
     assert one.batches is None
     for name in ("k", "e_max", "R", "alpha", "poles"):
         np.testing.assert_array_equal(getattr(out.tuned, name), getattr(one.tuned, name), err_msg=name)
-    assert out.objective_tuned["loss"] == one.objective_tuned["loss"] == kept["objective"]
-    assert out.timing["batches"] == 2 and out.timing["validation_s"] > 0
-    # the report and the summary list the searches
-    from tuning.report import report_md, summary_line, tune_summary
-
+    assert out.objective_tuned["loss"] == one.objective_tuned["loss"] == out.batches[1]["objective"]
+    assert out.timing["batches"] == 3 and out.timing["validation_s"] > 0
+    # generations fixed, no restarts: every search evaluates as many candidates as the kept one
+    assert out.timing["evaluations"] == one.timing["evaluations"] == 2 * 8
+    assert out.timing["evaluations_all_searches"] == 3 * out.timing["evaluations"]
+    # the report, the summary line, summary.json (no NaN or infinity allowed) and tuned.toml's header
     md = report_md(out, "paper.toml")
-    assert "## Searches" in md and md.count("| **yes** |") == 1
-    assert "best of 2 batches on 8 validation plants" in summary_line(out, "x")
-    d = json.loads(json.dumps(tune_summary(out)))
-    assert [r["seed"] for r in d["batches"]] == [1, 2]
+    assert "## Searches" in md and md.count("| **yes** |") == 1 and "| 2 | " in md
+    assert "best of 3 batches on 8 validation plants: seed 2" in summary_line(out, "x")
+    d = json.loads(json.dumps(tune_summary(out), allow_nan=False))
+    assert [r["seed"] for r in d["batches"]] == [1, 2, 3]
+    from tuning.report import tuned_toml
+
+    assert "# Kept: the search on the batch of tuning.seed = 2, of tuning.batches = 3" in tuned_toml(out, "p", "v")
+
+
+def test_searches_without_certified_gains_come_last_and_write_valid_json():
+    from tuning.report import report_md, tune_summary
+    from tuning.tune import batch_key
+
+    row = lambda fb, fr, ts: {"fell_back": fb, "validation_failure_rate": fr, "validation_settling_p95_s": ts}  # noqa
+    assert sorted([row(True, 0.0, 1.0), row(False, 0.5, None), row(False, 0.5, 2.0)], key=batch_key) == [
+        row(False, 0.5, 2.0), row(False, 0.5, None), row(True, 0.0, 1.0)]
+    # a margin no gains meet: every search falls back to the start; the outcome still writes
+    cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=2", "tuning.spectral_radius_margin=0.5"])
+    out = tune(cfg, progress=False, evaluate_holdout=False)
+    assert out.fell_back and all(r["fell_back"] and r["objective"] is None for r in out.batches)
+    json.dumps(tune_summary(out), allow_nan=False)
+    assert "none certified: the start's gains" in report_md(out, "paper.toml")
 
 
 @pytest.mark.parametrize("sets, message", [
@@ -78,7 +107,10 @@ def test_the_kept_search_is_the_single_batch_tune_of_its_seed():
      "tuning.holdout_seed = 3 is the seed of one of the tuning.batches = 3 batches"),
     (["tuning.batches=2", "tuning.validation_seed=2"],
      "tuning.validation_seed = 2 is the seed of one of the tuning.batches = 2 batches"),
-    (["tuning.batches=2", "tuning.validation_seed=1000"], "tuning.validation_seed must differ from tuning.holdout_seed"),
+    (["tuning.batches=2", "tuning.validation_seed=1000"], "tuning.validation_seed = 1000 is the seed of the held-out"),
+    (["tuning.batches=2", "tuning.validation_seed=1001"], "tuning.validation_seed = 1001 is the seed of the held-out"),
+    (["tuning.seed=1001"], "tuning.seed = 1001 is tuning.holdout_seed + 1"),
+    (["tuning.batches=2", "tuning.seed=1000"], "tuning.holdout_seed must differ from tuning.seed"),
     (["tuning.batches=2", f"tuning.seed={2**32 - 1}"], "is past 2^32 - 1"),
     (["tuning.batches=0"], "tuning.batches must be in [1, 64]"),
 ])

@@ -111,7 +111,7 @@ def write_outputs(folder, o: BaselineOutcome, cfg: Config, version: str) -> None
     folder = Path(folder)
     label = controllers.get(o.kind).label
     head = (f"# {label} tuned by ngmpc-jax {version} from {cfg.source}: objective "
-            f"{o.loss_start:.6g} -> {o.loss_tuned:.6g} (same batch, objective and optimiser as NG-CMPC).\n\n")
+            f"{o.loss_start:.6g} -> {o.loss_tuned:.6g} ({_same(cfg)}).\n\n")
     (folder / "tuned.toml").write_text(head + tomli_w.dumps(config_to_dict(o.tuned_config)))
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -121,8 +121,8 @@ def write_outputs(folder, o: BaselineOutcome, cfg: Config, version: str) -> None
     plot_loss(folder / "loss.png", np.array([[h[1]] for h in o.history]), 0,
               f"{label} tuning objective ({Path(cfg.source).name})")
     L = [f"# {label} tuning: {cfg.source}", "",
-         "Same scenario batch, per-scenario loss, aggregation and optimiser as `ngmpc tune` for NG-CMPC; no "
-         "linear certification exists for this controller, so there is no stability penalty.", "",
+         f"{_same(cfg, md=True)}; no linear certification exists for this controller, so there is no stability "
+         "penalty.", "",
          "| parameter | start | tuned |", "|---|---|---|"]
     L += [f"| {k} | {o.start[k]:.5g} | {o.tuned[k]:.5g} |" for k in o.names]
     L += ["", f"Objective: {o.loss_start:.6g} -> {o.loss_tuned:.6g} in {o.steps_run} steps ({o.wall_s:.1f} s).", ""]
@@ -132,5 +132,15 @@ def write_outputs(folder, o: BaselineOutcome, cfg: Config, version: str) -> None
 def summary_line(o: BaselineOutcome, out_dir: str) -> str:
     label = controllers.get(o.kind).label
     return (f"Tuned {label} ({', '.join(f'{k} {o.start[k]:.4g} -> {o.tuned[k]:.4g}' for k in o.names)}) "
-            f"in {o.steps_run} steps ({o.wall_s:.0f} s): objective {o.loss_start:.4g} -> {o.loss_tuned:.4g}, same batch "
-            f"and objective as NG-CMPC. Wrote {out_dir}/")
+            f"in {o.steps_run} steps ({o.wall_s:.0f} s): objective {o.loss_start:.4g} -> {o.loss_tuned:.4g}, "
+            f"{_same(o.tuned_config)}. Wrote {out_dir}/")
+
+
+def _same(cfg, md: bool = False) -> str:
+    """What the baseline shares with ``ngmpc tune`` for NG-CMPC: one search, on the batch of ``tuning.seed``."""
+    tick = "`" if md else ""
+    if cfg.tuning.batches == 1:
+        return ("Same scenario batch, per-scenario loss, aggregation and optimiser as " + tick + "ngmpc tune" + tick
+                + " for NG-CMPC") if md else "same batch, objective and optimiser as NG-CMPC"
+    return (f"one search on the batch of tuning.seed = {cfg.tuning.seed} (NG-CMPC's tuning.batches = "
+            f"{cfg.tuning.batches} searches do not apply to this controller), with NG-CMPC's objective and optimiser")

@@ -28,6 +28,11 @@ def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
         f" (1 + {c['knl_margin']:g}) k_nl(e_max) = {(1 + c['knl_margin']) * c['k_nl_at_e_max']:.4f}"
         f" < bound {c['knl_stability_bound']:.4f}).",
     ]
+    if out.batches:
+        kept = next(r for r in out.batches if r["kept"])
+        head.append(f"# Kept: the search on the batch of tuning.seed = {kept['seed']}, of tuning.batches = "
+                    f"{len(out.batches)} (seeds {out.batches[0]['seed']}-{out.batches[-1]['seed']}); the objective "
+                    "above is on that batch (report.md, Searches).")
     if out.fell_back:
         head.append("# No certified iterate was found: these are the start gains, unchanged.")
     return config_like_source(out.tuned_config, "\n".join(head))
@@ -162,13 +167,15 @@ def _batches_md(out: TuneOutcome) -> list[str]:
          f"with its own search seed. Each one's gains ran on a validation Monte Carlo of {t.validation_n} other plants "
          f"(seed {t.validation_seed}, {fr}real quantisers, every distance); the gains that fail on the fewest are kept "
          f"(ties: the lower settling p95): the batch of `tuning.seed = {kept['seed']}`. Training objectives of "
-         "different batches are not comparable. The held-out Monte Carlo below runs yet other plants "
+         "different batches are not comparable; a search that found no certified gains (it returns the start's) "
+         "comes last. The held-out Monte Carlo below runs yet other plants "
          f"(seed {t.holdout_seed}), which the choice never saw.", "",
          "| batch seed | training objective | validation failures | of which hunting | validation settling p95 [s] | kept |",
          "|---|---|---|---|---|---|"]
     for r in out.batches:
         ts = r["validation_settling_p95_s"]
-        L.append(f"| {r['seed']} | {r['objective']:.6g}{' (fell back)' if r['fell_back'] else ''} | "
+        obj = "none certified: the start's gains" if r["fell_back"] else f"{r['objective']:.6g}"
+        L.append(f"| {r['seed']} | {obj} | "
                  f"{100 * r['validation_failure_rate']:.2f} % | {r['validation_failures'].get('hunting', 0)} | "
                  f"{_fmt(ts)} | {'**yes**' if r['kept'] else ''} |")
     return L

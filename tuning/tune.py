@@ -28,7 +28,7 @@ from .problem import TuningProblem, make_problem
 from .tuner import OptimiserSettings, TuneResult, optimise, restart_starts
 
 __all__ = ["TuneOutcome", "tune", "run_tuner", "certify", "cmpc_config", "with_params", "optimiser_settings",
-           "evaluate", "choose_batch", "validation_config"]
+           "evaluate", "choose_batch", "validate", "batch_key", "validation_config"]
 
 
 def optimiser_settings(cfg: Config) -> OptimiserSettings:
@@ -227,36 +227,53 @@ def validation_config(cfg: Config) -> Config:
     return replace(cfg, sets)
 
 
-def choose_batch(cfg: Config, searches: list, *, progress: bool = False, log=None) -> tuple[int, list[dict]]:
-    """The search whose gains fail on the fewest of ``tuning.validation_n`` plants from
-    ``tuning.validation_seed`` (ties: the lower settling-time p95), and one row per search.
-
-    A batch of ``tuning.n_plants`` plants can mislead a search (on the physics plant, batch seed 2
-    gave gains that hunt on 9.8 % of 2000 held-out rigs, seeds 1 and 3 on 2.6 and 0.8 %:
-    docs/physics-plant.md), and the training objectives of different batches are not comparable;
-    a larger Monte Carlo of other plants tells the searches apart. It is not the held-out one
-    (``tuning.holdout_seed``), which stays unseen by the choice.
-    """
+def validate(cfg: Config, search: _Search, *, progress: bool = False) -> dict:
+    """One search's row: its gains on ``tuning.validation_n`` plants from ``tuning.validation_seed``
+    (:func:`validation_config`), the exact rules and the real quantisers at every distance."""
     from .montecarlo import run_montecarlo, summarise
 
-    log = log or (lambda msg: None)
     t = cfg.tuning
     vcfg = validation_config(cfg)
+    mc = run_montecarlo(with_params(vcfg, search.tuned), search.tuned, t.validation_n, t.validation_seed,
+                        progress=progress, log=lambda m: None)
+    m = summarise(mc, controller="ng-cmpc", config=cfg.source, package_version="")
+    loss = float(search.res.loss)
+    return {"seed": search.seed, "objective": loss if math.isfinite(loss) else None, "fell_back": search.fell_back,
+            "validation_failure_rate": m["failure_rate"], "validation_failures": m["failures"],
+            "validation_settling_p95_s": m["metrics"]["settling_time_s"]["p95"], "validation_wall_s": mc.wall_s}
+
+
+def batch_key(row: dict) -> tuple:
+    """The order of :func:`choose_batch`: certified before fallen back (a search that found no certified
+    gains returns the start's), then fewer validation failures, then the lower settling p95."""
+    ts = row["validation_settling_p95_s"]
+    return (row["fell_back"], row["validation_failure_rate"], math.inf if ts is None else ts)
+
+
+def _row_text(row: dict, n: int) -> str:
+    ts = row["validation_settling_p95_s"]
+    return (f"tune: batch seed {row['seed']}: gains fail on {100 * row['validation_failure_rate']:.2f} % of {n} "
+            f"validation plants (hunting {row['validation_failures'].get('hunting', 0)}), settling p95 "
+            f"{'-' if ts is None else f'{ts:.3f}'} s"
+            + (" (no certified gains: the start's)" if row["fell_back"] else ""))
+
+
+def choose_batch(cfg: Config, searches: list, *, progress: bool = False, log=None) -> tuple[int, list[dict]]:
+    """The search whose gains fail on the fewest of ``tuning.validation_n`` plants from
+    ``tuning.validation_seed`` (:func:`batch_key`), and one row per search (:func:`validate`).
+
+    A batch of ``tuning.n_plants`` plants can mislead a search (on the physics plant, one batch of
+    16 misled its search for four of nine seeds: docs/physics-plant.md), and the training
+    objectives of different batches are not comparable; a larger Monte Carlo of other plants
+    tells the searches apart. It is not the held-out one (``tuning.holdout_seed``), which stays
+    unseen by the choice. :func:`tune` does the same search by search, keeping only the best so far.
+    """
+    log = log or (lambda msg: None)
     rows = []
     for s in searches:
-        mc = run_montecarlo(with_params(vcfg, s.tuned), s.tuned, t.validation_n, t.validation_seed,
-                            progress=progress, log=lambda m: None)
-        m = summarise(mc, controller="ng-cmpc", config=cfg.source, package_version="")
-        ts95 = m["metrics"]["settling_time_s"]["p95"]
-        rows.append({"seed": s.seed, "objective": float(s.res.loss), "fell_back": s.fell_back,
-                     "validation_failure_rate": m["failure_rate"], "validation_failures": m["failures"],
-                     "validation_settling_p95_s": ts95, "validation_wall_s": mc.wall_s})
-        log(f"tune: batch seed {s.seed}: gains fail on {100 * m['failure_rate']:.2f} % of {t.validation_n} validation "
-            f"plants (hunting {m['failures'].get('hunting', 0)}), settling p95 "
-            f"{'-' if ts95 is None else f'{ts95:.3f}'} s")
-    key = lambda r: (r["validation_failure_rate"], math.inf if r["validation_settling_p95_s"] is None  # noqa: E731
-                     else r["validation_settling_p95_s"])
-    best = min(range(len(rows)), key=lambda i: key(rows[i]))
+        rows.append(validate(cfg, s, progress=progress))
+        log(_row_text(rows[-1], cfg.tuning.validation_n))
+    best = min(range(len(rows)), key=lambda i: batch_key(rows[i]))
     for i, r in enumerate(rows):
         r["kept"] = i == best
     return best, rows
@@ -265,26 +282,41 @@ def choose_batch(cfg: Config, searches: list, *, progress: bool = False, log=Non
 def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=None) -> TuneOutcome:
     """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes (none by default).
 
-    With ``tuning.batches`` > 1, one search per batch seed (``tuning.seed``, ``seed + 1``, ...)
-    and :func:`choose_batch` keeps one; the outcome's objective, history and population are that
-    search's, and ``batches`` lists them all."""
+    With ``tuning.batches`` > 1, one search per batch seed (``tuning.seed``, ``seed + 1``, ...),
+    each validated (:func:`validate`) as it ends and kept by :func:`batch_key` (the best so far
+    stays, the others are dropped: memory holds two searches at most); the outcome's objective,
+    history and population are that search's, and ``batches`` lists them all."""
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     seeds = [cfg.tuning.seed + i for i in range(cfg.tuning.batches)]
-    searches = []
+    sums = dict.fromkeys(("setup_s", "compile_s", "wall_s", "population_s", "population_compile_s",
+                          "evaluations"), 0.0)
+    chosen, chosen_row, batches, t_val = None, None, None, 0.0
     for i, seed in enumerate(seeds):
         if len(seeds) > 1:
             log(f"tune: search {i + 1} of {len(seeds)}, on the batch of tuning.seed = {seed}")
-        searches.append(_search(cfg, seed, progress=progress, log=log))
-    batches = None
-    t_val = 0.0
-    k = 0
-    if len(searches) > 1:
+        s = _search(cfg, seed, progress=progress, log=log)
+        for key, v in (("setup_s", s.setup_s), ("compile_s", s.res.compile_s), ("wall_s", s.res.wall_s)):
+            sums[key] += v
+        if s.pop is not None:
+            sums["population_s"] += s.pop.wall_s
+            sums["population_compile_s"] += s.pop.compile_s
+            sums["evaluations"] += s.pop.evaluations
+        if len(seeds) == 1:
+            chosen = s
+            break
         tv = time.perf_counter()
-        k, batches = choose_batch(cfg, searches, progress=progress, log=log)
-        t_val = time.perf_counter() - tv
-        log(f"tune: kept the search on the batch of tuning.seed = {searches[k].seed}")
-    chosen = searches[k]
+        row = validate(cfg, s, progress=progress)
+        t_val += time.perf_counter() - tv
+        log(_row_text(row, cfg.tuning.validation_n))
+        batches = (batches or []) + [row]
+        if chosen is None or batch_key(row) < batch_key(chosen_row):
+            chosen, chosen_row = s, row   # the others' problems and compiled programs go with them
+        del s
+    if batches:
+        for r in batches:
+            r["kept"] = r is chosen_row
+        log(f"tune: kept the search on the batch of tuning.seed = {chosen.seed}")
     prob, res, pop, fell_back, tuned = chosen.prob, chosen.res, chosen.pop, chosen.fell_back, chosen.tuned
     t1 = time.perf_counter()
     cert0 = certify(cfg, prob.base)
@@ -309,15 +341,15 @@ def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, l
     R = int(np.shape(res.history[0]["loss"])[0])
     cols = [np.asarray(getattr(phys, n), np.float64).reshape(len(res.history), R, -1) for n in prob.space.tuned]
     param_history = np.concatenate(cols, axis=-1)
-    compile_s = sum(s.res.compile_s for s in searches)
-    timing = {"setup_s": sum(s.setup_s for s in searches), "compile_s": compile_s,
-              "optimise_s": sum(s.res.wall_s for s in searches) - compile_s,
+    # times summed over the searches; steps_run, generations and evaluations are the kept search's
+    timing = {"setup_s": sums["setup_s"], "compile_s": sums["compile_s"],
+              "optimise_s": sums["wall_s"] - sums["compile_s"],
               "certify_s": t_cert, "holdout_s": t_eval, "total_s": time.perf_counter() - t0,
               "steps_run": res.steps_run, "gradient_mode": res.mode, "devices": len(jax.devices()),
-              "method": cfg.tuning.method, "batches": len(searches), "validation_s": t_val}
+              "method": cfg.tuning.method, "batches": len(seeds), "validation_s": t_val}
     if pop is not None:
-        timing.update(population_s=sum(s.pop.wall_s for s in searches),
-                      population_compile_s=sum(s.pop.compile_s for s in searches), generations=pop.generations,
-                      evaluations=sum(s.pop.evaluations for s in searches))
+        timing.update(population_s=sums["population_s"], population_compile_s=sums["population_compile_s"],
+                      generations=pop.generations, evaluations=pop.evaluations,
+                      evaluations_all_searches=int(sums["evaluations"]))
     return TuneOutcome(prob.base, tuned, tuned_cfg, res, obj0, obj1, cert0, cert, before, after,
                        param_columns(prob), timing, fell_back, param_history, pop, general, batches)

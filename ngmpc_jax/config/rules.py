@@ -120,19 +120,25 @@ def _seeds_differ(s, c):
         raise ConfigError(f"tuning.holdout_seed must differ from tuning.seed ({s['seed']}): "
                           "the held-out Monte Carlo must use draws the tuner never saw")
     batches = s["batches"]
-    if batches > 1:   # the seeds of the batches: seed, seed + 1, ... (the validation only runs with several)
-        seeds = range(s["seed"], s["seed"] + batches)
-        if seeds[-1] > 2**32 - 1:
-            raise ConfigError(f"tuning.seed = {s['seed']} with tuning.batches = {batches}: the last batch's seed "
-                              f"{seeds[-1]} is past 2^32 - 1")
-        for key in ("holdout_seed", "validation_seed"):
-            if s[key] in seeds:
-                raise ConfigError(f"tuning.{key} = {s[key]} is the seed of one of the tuning.batches = {batches} "
-                                  f"batches (tuning.seed {s['seed']} to {seeds[-1]}): its Monte Carlo must use draws "
-                                  "the tuner never saw")
-        if s["validation_seed"] == s["holdout_seed"]:
-            raise ConfigError(f"tuning.validation_seed must differ from tuning.holdout_seed ({s['holdout_seed']}): "
-                              "the held-out Monte Carlo must not be the one that chose the gains")
+    seeds = range(s["seed"], s["seed"] + batches)   # the batches' seeds: seed, seed + 1, ...
+    if seeds[-1] > 2**32 - 1:
+        raise ConfigError(f"tuning.seed = {s['seed']} with tuning.batches = {batches}: the last batch's seed "
+                          f"{seeds[-1]} is past 2^32 - 1")
+    unseen = {s["holdout_seed"]: "tuning.holdout_seed", s["holdout_seed"] + 1: "tuning.holdout_seed + 1"}
+    if batches > 1:   # the validation runs only with several searches
+        unseen[s["validation_seed"]] = unseen.get(s["validation_seed"], "tuning.validation_seed")
+        if s["validation_seed"] in (s["holdout_seed"], s["holdout_seed"] + 1):
+            raise ConfigError(f"tuning.validation_seed = {s['validation_seed']} is the seed of the held-out Monte Carlo "
+                              f"(tuning.holdout_seed {s['holdout_seed']}, and + 1 for its widened plants): the held-out "
+                              "plants must not be the ones that chose the gains")
+    for seed, key in unseen.items():
+        if seed in seeds and batches > 1:
+            raise ConfigError(f"{key} = {seed} is the seed of one of the tuning.batches = {batches} batches "
+                              f"(tuning.seed {s['seed']} to {seeds[-1]}): its Monte Carlo must use draws the tuner "
+                              "never saw")
+        if seed in seeds:
+            raise ConfigError(f"tuning.seed = {seed} is {key}, the seed of the held-out Monte Carlo's widened plants: "
+                              "they must be draws the tuner never saw")
 
 
 def _batch_friction(s, c):
