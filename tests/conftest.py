@@ -77,6 +77,9 @@ SLOW_CASES = {
     # hostile instances against enumeration: the rate-limited shapes and N 3, m 1 stay
     "tests/test_qp.py::test_exact_on_hostile_instances_against_enumeration[3-7-None]",
     "tests/test_qp.py::test_exact_on_hostile_instances_against_enumeration[3-3-None]",
+    # 28 s of the default suite (14:21 on a clean clone, 2026-12-25): reading a schema-1 gain file (files of
+    # the current schema are verified in the default suite)
+    "tests/test_export.py::test_schema_1_is_read_for_one_constrained_sample",
 }
 
 

@@ -232,8 +232,10 @@ def test_gains_with_another_constraint_horizon_are_refused(tmp_path):
     assert out["u_pwm"][0] == pytest.approx(u_bf[0], abs=1e-6)
     rt = RealtimeController.from_design(d, params, static)
     assert rt.step(0.0, 150.0) == pytest.approx(u_bf[0], abs=1e-6)
-    full = load_config(tuned, ["experiment.duration_s=0.2"])          # its own n_constrained = 1: full drive
-    assert simulate(full, distances_mm=[150.0], trajectories=True)["results"][0]["u_pwm"][0] == 255.0
+    full = load_config(tuned)          # its own n_constrained = 1: full drive (the real-time controller)
+    d1 = ctrl.design(ctrl.params(full), ctrl.static(full), plant_from_config(full.plant), full.plant.Ts)
+    assert RealtimeController.from_design(d1, ctrl.params(full), ctrl.static(full)).step(0.0, 150.0) == pytest.approx(
+        255.0, abs=1e-9)
 
 
 @pytest.fixture(scope="module", params=[("freeze_comp", []), ("hold", RATE), ("comp", [])],

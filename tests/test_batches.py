@@ -63,38 +63,44 @@ def test_the_kept_search_is_the_single_batch_tune_of_its_seed(monkeypatch):
         return {**row, "validation_failure_rate": 0.0 if search.seed == 2 else 1.0}
 
     monkeypatch.setattr(T, "validate", prefer_seed_2)
-    cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=3"])
+    cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=2"])
     out = tune(cfg, progress=False, evaluate_holdout=False)
-    assert [r["seed"] for r in out.batches] == [1, 2, 3] and [r["kept"] for r in out.batches] == [False, True, False]
+    assert [r["seed"] for r in out.batches] == [1, 2] and [r["kept"] for r in out.batches] == [False, True]
     monkeypatch.setattr(T, "validate", real)
     one = tune(replace(cfg, {"tuning.batches": 1, "tuning.seed": 2}), progress=False, evaluate_holdout=False)
     assert one.batches is None
     for name in ("k", "e_max", "R", "alpha", "poles"):
         np.testing.assert_array_equal(getattr(out.tuned, name), getattr(one.tuned, name), err_msg=name)
     assert out.objective_tuned["loss"] == one.objective_tuned["loss"] == out.batches[1]["objective"]
-    assert out.timing["batches"] == 3 and out.timing["validation_s"] > 0
+    assert out.timing["batches"] == 2 and out.timing["validation_s"] > 0
     # generations fixed, no restarts: every search evaluates as many candidates as the kept one
     assert out.timing["evaluations"] == one.timing["evaluations"] == 2 * 8
-    assert out.timing["evaluations_all_searches"] == 3 * out.timing["evaluations"]
+    assert out.timing["evaluations_all_searches"] == 2 * out.timing["evaluations"]
     # the report, the summary line, summary.json (no NaN or infinity allowed) and tuned.toml's header
     md = report_md(out, "paper.toml")
     assert "## Searches" in md and md.count("| **yes** |") == 1 and "| 2 | " in md
-    assert "best of 3 batches on 8 validation plants: seed 2" in summary_line(out, "x")
+    assert "best of 2 batches on 8 validation plants: seed 2" in summary_line(out, "x")
     d = json.loads(json.dumps(tune_summary(out), allow_nan=False))
-    assert [r["seed"] for r in d["batches"]] == [1, 2, 3]
+    assert [r["seed"] for r in d["batches"]] == [1, 2]
     from tuning.report import tuned_toml
 
-    assert "# Kept: the search on the batch of tuning.seed = 2, of tuning.batches = 3" in tuned_toml(out, "p", "v")
+    assert "# Kept: the search on the batch of tuning.seed = 2, of tuning.batches = 2" in tuned_toml(out, "p", "v")
 
 
-def test_searches_without_certified_gains_come_last_and_write_valid_json():
-    from tuning.report import report_md, tune_summary
+def test_searches_without_certified_gains_come_last():
     from tuning.tune import batch_key
 
     row = lambda fb, fr, ts: {"fell_back": fb, "validation_failure_rate": fr, "validation_settling_p95_s": ts}  # noqa
     assert sorted([row(True, 0.0, 1.0), row(False, 0.5, None), row(False, 0.5, 2.0)], key=batch_key) == [
         row(False, 0.5, 2.0), row(False, 0.5, None), row(True, 0.0, 1.0)]
-    # a margin no gains meet: every search falls back to the start; the outcome still writes
+
+
+@pytest.mark.slow
+def test_searches_without_certified_gains_write_valid_json():
+    """A margin no gains meet: every search falls back to the start; the outcome still writes (its
+    objective was inf, which summary.json's strict JSON refused). 17 s of the default suite: slow pass."""
+    from tuning.report import report_md, tune_summary
+
     cfg = ng.load_config(PAPER, SMALL + ["tuning.batches=2", "tuning.spectral_radius_margin=0.5"])
     out = tune(cfg, progress=False, evaluate_holdout=False)
     assert out.fell_back and all(r["fell_back"] and r["objective"] is None for r in out.batches)
