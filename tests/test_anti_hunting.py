@@ -158,15 +158,22 @@ def test_gains_with_the_options_off_run_on_a_config_that_has_them_on(tmp_path):
         controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
 
 
+def _edited(src, dst, edits: dict):
+    """``dst``: the config ``src`` with each key of ``edits`` (found exactly once) replaced by its value."""
+    text = src.read_text()
+    for old, new in edits.items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    dst.write_text(text)
+    return dst
+
+
 def test_gains_with_other_horizons_are_refused_naming_the_set_that_runs_them(tmp_path):
     """A tuned file with another prediction (or control) horizon is refused, saying which, with what the
     config has and the --set that runs the gains; with that --set they run, with their own R."""
     from ngmpc_jax.experiment import controller_params
 
-    tuned = tmp_path / "tuned.toml"
-    text = PAPER.read_text()
-    assert text.count("Np = 20 ") == 1 and text.count("R = 0.1 ") == 1
-    tuned.write_text(text.replace("Np = 20 ", "Np = 100 ").replace("R = 0.1 ", "R = 2.5 "))
+    tuned = _edited(PAPER, tmp_path / "tuned.toml", {"Np = 20 ": "Np = 100 ", "R = 0.1 ": "R = 2.5 "})
     with pytest.raises(ConfigError, match=r"tuned.toml: mpc.Np is 100 there but 20 in .*paper.toml "
                                           r"\(run with --set mpc.Np=100\)$"):
         controller_params(load_config(PAPER), "ng-cmpc", str(tuned))
@@ -196,10 +203,7 @@ def test_gains_with_another_constraint_horizon_are_refused(tmp_path):
     from ngmpc_jax.nonlinear_gain import scaled_error
     from ngmpc_jax.realtime import RealtimeController
 
-    tuned = tmp_path / "tuned.toml"
-    text = PHYSICS.read_text()
-    assert text.count("alpha = 0.1 ") == 1 and text.count("R = 0.1 ") == 1
-    tuned.write_text(text.replace("alpha = 0.1 ", "alpha = 0.763 ").replace("R = 0.1 ", "R = 0.173 "))
+    tuned = _edited(PHYSICS, tmp_path / "tuned.toml", {"alpha = 0.1 ": "alpha = 0.763 ", "R = 0.1 ": "R = 0.173 "})
     with pytest.raises(ConfigError, match=r"tuned.toml: mpc.n_constrained is 1 there but 3 in .*physics.toml "
                                           r"\(run with --set mpc.n_constrained=1\)$"):
         controller_params(load_config(PHYSICS, ["mpc.n_constrained=3"]), "ng-cmpc", str(tuned))

@@ -24,7 +24,7 @@ SMALL = ["experiment.duration_s=1.5", "tuning.generations=2", "tuning.population
 
 def _fake(seed, params, loss=1.0):
     res = types.SimpleNamespace(loss=loss)
-    return _Search(seed, None, None, res, None, False, params, 0.0)
+    return _Search(seed, None, res, None, False, params, 0.0)
 
 
 def test_choose_batch_never_keeps_gains_that_fail_everywhere():
@@ -33,11 +33,12 @@ def test_choose_batch_never_keeps_gains_that_fail_everywhere():
     # k_nl(e_max) = cosh(40 * 1) ~ 1e17, past the paper's Jury bound (2.96) by 17 orders: unstable on every plant
     bad = good._replace(k=np.float64(40.0), e_max=np.float64(1.0))
     for order in ((good, bad), (bad, good)):
-        k, rows = choose_batch(cfg, [_fake(1, order[0], 0.5), _fake(2, order[1], 0.1)])
+        searches = [_fake(1, order[0], 0.5), _fake(2, order[1], 0.1)]
+        k, rows, kept = choose_batch(cfg, iter(searches))   # any iterable, as tune() passes a generator
         i_bad = order.index(bad)
         assert rows[i_bad]["validation_failure_rate"] == 1.0
         assert rows[1 - i_bad]["validation_failure_rate"] < 1.0
-        assert k == 1 - i_bad and [r["kept"] for r in rows] == [i == k for i in range(2)]
+        assert k == 1 - i_bad and [r["kept"] for r in rows] == [i == k for i in range(2)] and kept is searches[k]
         assert [r["seed"] for r in rows] == [1, 2]
 
 

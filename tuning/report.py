@@ -17,6 +17,11 @@ __all__ = ["tuned_toml", "history_csv", "report_md", "summary_line", "losses_mat
            "tune_summary"]
 
 
+def _kept(out: TuneOutcome) -> dict:
+    """The row of the kept search among ``out.batches``."""
+    return next(r for r in out.batches if r["kept"])
+
+
 def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
     """A complete config (every command accepts it) with the tuned gains, and a provenance header: the
     source file's text with the tuned values edited in (its comments kept), or a compact dump."""
@@ -29,7 +34,7 @@ def tuned_toml(out: TuneOutcome, source: str, version: str) -> str:
         f" < bound {c['knl_stability_bound']:.4f}).",
     ]
     if out.batches:
-        kept = next(r for r in out.batches if r["kept"])
+        kept = _kept(out)
         head.append(f"# Kept: the search on the batch of tuning.seed = {kept['seed']}, of tuning.batches = "
                     f"{len(out.batches)} (seeds {out.batches[0]['seed']}-{out.batches[-1]['seed']}); the objective "
                     "above is on that batch (report.md, Searches).")
@@ -161,7 +166,7 @@ def _batches_md(out: TuneOutcome) -> list[str]:
     fr = ""
     if cfg.plant.kind == "physics":
         fr = {"lugre": "LuGre friction, ", "exact": "exact stick/slip friction, "}[t.batch_friction]
-    kept = next(r for r in out.batches if r["kept"])
+    kept = _kept(out)
     L = ["## Searches", "",
          f"{len(out.batches)} searches (`tuning.batches`), each on its own batch of {t.n_plants} perturbed plants and "
          f"with its own search seed. Each one's gains ran on a validation Monte Carlo of {t.validation_n} other plants "
@@ -218,7 +223,7 @@ def summary_line(out: TuneOutcome, out_dir: str) -> str:
     how = (f"{t['steps_run']} steps" if out.population is None else
            f"{out.population.generations} generations" + (f" + {t['steps_run']} steps" if t["method"] == "hybrid" else ""))
     if out.batches:
-        kept = next(r for r in out.batches if r["kept"])
+        kept = _kept(out)
         how += (f", best of {len(out.batches)} batches on {out.tuned_config.tuning.validation_n} validation plants: "
                 f"seed {kept['seed']}")
     s = (f"Tuned {', '.join(out.names)} ({t.get('method', 'gradient')}: {how}, {t['total_s']:.0f} s): robust "

@@ -190,10 +190,9 @@ def _population_as_result(pop, theta0: dict) -> TuneResult:
 
 @dataclasses.dataclass
 class _Search:
-    """One of ``tuning.batches`` searches: its config (``tuning.seed`` its own), problem and result."""
+    """One of ``tuning.batches`` searches: its batch seed, problem and result."""
 
     seed: int
-    cfg: Config
     prob: TuningProblem
     res: TuneResult
     pop: object
@@ -215,7 +214,7 @@ def _search(cfg: Config, seed: int, *, progress: bool, log) -> _Search:
     fell_back = not math.isfinite(res.loss)
     tuned = prob.base if fell_back else prob.params(res.theta)
     tuned = Params(*(None if x is None else np.asarray(x, np.float64) for x in tuned))
-    return _Search(seed, c, prob, res, pop, fell_back, tuned, setup_s)
+    return _Search(seed, prob, res, pop, fell_back, tuned, setup_s)
 
 
 def validation_config(cfg: Config) -> Config:
@@ -258,64 +257,64 @@ def _row_text(row: dict, n: int) -> str:
             + (" (no certified gains: the start's)" if row["fell_back"] else ""))
 
 
-def choose_batch(cfg: Config, searches: list, *, progress: bool = False, log=None) -> tuple[int, list[dict]]:
+def choose_batch(cfg: Config, searches, *, progress: bool = False, log=None) -> tuple[int, list[dict], _Search]:
     """The search whose gains fail on the fewest of ``tuning.validation_n`` plants from
-    ``tuning.validation_seed`` (:func:`batch_key`), and one row per search (:func:`validate`).
+    ``tuning.validation_seed`` (:func:`batch_key`; ties: the first), one row per search
+    (:func:`validate`), and that search.
 
     A batch of ``tuning.n_plants`` plants can mislead a search (on the physics plant, one batch of
     16 misled its search for four of nine seeds: docs/physics-plant.md), and the training
     objectives of different batches are not comparable; a larger Monte Carlo of other plants
     tells the searches apart. It is not the held-out one (``tuning.holdout_seed``), which stays
-    unseen by the choice. :func:`tune` does the same search by search, keeping only the best so far.
+    unseen by the choice. ``searches`` may be any iterable: :func:`tune` passes a generator, so
+    that only the best search so far and the one being validated stay in memory.
     """
     log = log or (lambda msg: None)
-    rows = []
-    for s in searches:
+    rows, best, best_i = [], None, -1
+    for i, s in enumerate(searches):
         rows.append(validate(cfg, s, progress=progress))
         log(_row_text(rows[-1], cfg.tuning.validation_n))
-    best = min(range(len(rows)), key=lambda i: batch_key(rows[i]))
+        if best is None or batch_key(rows[-1]) < batch_key(rows[best_i]):
+            best, best_i = s, i   # the others' problems and compiled programs go with them
+        del s
     for i, r in enumerate(rows):
-        r["kept"] = i == best
-    return best, rows
+        r["kept"] = i == best_i
+    return best_i, rows, best
 
 
 def tune(cfg: Config, *, progress: bool = True, evaluate_holdout: bool = True, log=None) -> TuneOutcome:
     """Tune ``cfg`` (module docstring). ``log`` receives one-line progress notes (none by default).
 
     With ``tuning.batches`` > 1, one search per batch seed (``tuning.seed``, ``seed + 1``, ...),
-    each validated (:func:`validate`) as it ends and kept by :func:`batch_key` (the best so far
-    stays, the others are dropped: memory holds two searches at most); the outcome's objective,
-    history and population are that search's, and ``batches`` lists them all."""
+    each validated as it ends by :func:`choose_batch` (the best so far stays, the others are
+    dropped: memory holds two searches at most); the outcome's objective, history and population
+    are that search's, and ``batches`` lists them all."""
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     seeds = [cfg.tuning.seed + i for i in range(cfg.tuning.batches)]
     sums = dict.fromkeys(("setup_s", "compile_s", "wall_s", "population_s", "population_compile_s",
                           "evaluations"), 0.0)
-    chosen, chosen_row, batches, t_val = None, None, None, 0.0
-    for i, seed in enumerate(seeds):
-        if len(seeds) > 1:
-            log(f"tune: search {i + 1} of {len(seeds)}, on the batch of tuning.seed = {seed}")
-        s = _search(cfg, seed, progress=progress, log=log)
-        for key, v in (("setup_s", s.setup_s), ("compile_s", s.res.compile_s), ("wall_s", s.res.wall_s)):
-            sums[key] += v
-        if s.pop is not None:
-            sums["population_s"] += s.pop.wall_s
-            sums["population_compile_s"] += s.pop.compile_s
-            sums["evaluations"] += s.pop.evaluations
-        if len(seeds) == 1:
-            chosen = s
-            break
-        tv = time.perf_counter()
-        row = validate(cfg, s, progress=progress)
-        t_val += time.perf_counter() - tv
-        log(_row_text(row, cfg.tuning.validation_n))
-        batches = (batches or []) + [row]
-        if chosen is None or batch_key(row) < batch_key(chosen_row):
-            chosen, chosen_row = s, row   # the others' problems and compiled programs go with them
-        del s
-    if batches:
-        for r in batches:
-            r["kept"] = r is chosen_row
+
+    def searches():
+        for i, seed in enumerate(seeds):
+            if len(seeds) > 1:
+                log(f"tune: search {i + 1} of {len(seeds)}, on the batch of tuning.seed = {seed}")
+            s = _search(cfg, seed, progress=progress, log=log)
+            for key, v in (("setup_s", s.setup_s), ("compile_s", s.res.compile_s), ("wall_s", s.res.wall_s)):
+                sums[key] += v
+            if s.pop is not None:
+                sums["population_s"] += s.pop.wall_s
+                sums["population_compile_s"] += s.pop.compile_s
+                sums["evaluations"] += s.pop.evaluations
+            yield s
+            del s   # not held while the next search runs
+
+    batches, t_val = None, 0.0
+    if len(seeds) == 1:
+        chosen = next(searches())
+    else:
+        _, batches, chosen = choose_batch(cfg, searches(), progress=progress, log=log)
+        t_val = sum(r["validation_wall_s"] for r in batches)
         log(f"tune: kept the search on the batch of tuning.seed = {chosen.seed}")
     prob, res, pop, fell_back, tuned = chosen.prob, chosen.res, chosen.pop, chosen.fell_back, chosen.tuned
     t1 = time.perf_counter()

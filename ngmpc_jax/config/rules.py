@@ -126,11 +126,11 @@ def _seeds_differ(s, c):
                           f"{seeds[-1]} is past 2^32 - 1")
     unseen = {s["holdout_seed"]: "tuning.holdout_seed", s["holdout_seed"] + 1: "tuning.holdout_seed + 1"}
     if batches > 1:   # the validation runs only with several searches
-        unseen[s["validation_seed"]] = unseen.get(s["validation_seed"], "tuning.validation_seed")
-        if s["validation_seed"] in (s["holdout_seed"], s["holdout_seed"] + 1):
+        if s["validation_seed"] in unseen:
             raise ConfigError(f"tuning.validation_seed = {s['validation_seed']} is the seed of the held-out Monte Carlo "
                               f"(tuning.holdout_seed {s['holdout_seed']}, and + 1 for its widened plants): the held-out "
                               "plants must not be the ones that chose the gains")
+        unseen[s["validation_seed"]] = "tuning.validation_seed"
     for seed, key in unseen.items():
         if seed in seeds and batches > 1:
             raise ConfigError(f"{key} = {seed} is the seed of one of the tuning.batches = {batches} batches "
