@@ -15,12 +15,7 @@ pooled as the Monte Carlo pools settling times, and the share of (rig, distance)
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-
-
-def _interrupted(signum, frame):
-    raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
@@ -39,12 +34,10 @@ def main(argv=None) -> int:
         if not ok:
             print(f"settling_bound: error: {name} must be {rule}", file=sys.stderr)
             return 2
-    signal.signal(signal.SIGTERM, _interrupted)
-    try:
-        return _run(args)
-    except KeyboardInterrupt:
-        print("settling_bound: interrupted; nothing written", file=sys.stderr)
-        return 130
+    # SIGINT / SIGTERM: one line, exit 130 / 143, the half-written output folder removed (as ngmpc does)
+    from ngmpc_cli.signals import run_guarded
+
+    return run_guarded(lambda: _run(args), "settling_bound")
 
 
 def _run(args) -> int:

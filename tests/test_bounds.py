@@ -136,3 +136,24 @@ def test_script_writes_the_bound_and_refuses_bad_input(tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("mine")
     q = run(str(PAPER), "--n", "2", "--out", str(tmp_path / "mine"))
     assert q.returncode == 2 and (tmp_path / "mine" / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.slow
+def test_script_sigterm_leaves_nothing(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    p = subprocess.Popen([sys.executable, "scripts/settling_bound.py", str(PHYSICS), "--n", "200000", "--out",
+                          str(tmp_path / "bound")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".bound.tmp-*")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".bound.tmp-*")), "the script never started writing"
+    time.sleep(1.0)   # inside the computation
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert err.strip().splitlines() == ["settling_bound: interrupted (SIGTERM)"]
+    assert list(tmp_path.iterdir()) == []
