@@ -16,7 +16,7 @@ import numpy as np
 from .config import PERTURBATION_FAMILIES, PHYSICS_ONLY_FAMILIES, Config, Distribution, nominal
 
 __all__ = ["ScenarioSet", "draw_scenarios", "perturbation_static", "perturbation_arrays", "linear_plants", "draw",
-           "simulated_plant", "PHYSICS_NOMINAL"]
+           "simulated_plant", "PHYSICS_NOMINAL", "chunks", "distance_labels"]
 
 # Nominal values of the physics plant's perturbation families (from the families table).
 PHYSICS_NOMINAL = {name: nominal(name) for name in PHYSICS_ONLY_FAMILIES}
@@ -175,3 +175,31 @@ def simulated_plant(cfg: Config, scen: ScenarioSet | None = None, n_dist: int = 
         return plant_from_config(cfg.plant)
     rep = lambda x: jnp.asarray(np.repeat(x, n_dist, axis=0))  # noqa: E731
     return Plant(rep(scen.Ap), rep(scen.Bp), rep(scen.Cp))
+
+
+def distance_labels(dist) -> list:
+    """Column labels of the distances (``50``; a repeated move gets ``#2``, ``#3`` ...)."""
+    seen, out = {}, []
+    for d in dist:
+        key = f"{d:g}"
+        seen[key] = seen.get(key, 0) + 1
+        out.append(key if seen[key] == 1 else f"{key}#{seen[key]}")
+    return out
+
+
+def chunks(n: int, chunk_size: int):
+    """The Monte Carlo's chunks of ``n`` scenarios: ``(start, stop, first)`` per chunk, where
+    ``[start, stop)`` are the scenarios it scores and ``[first, stop)`` those it runs.
+
+    All chunks run the same number of scenarios, so the rollout compiles once: as many chunks as
+    ``chunk_size`` needs, of equal size ``ceil(n / chunks)``; the last one, short by fewer
+    scenarios than there are chunks, starts early and runs again a few scenarios of the chunk
+    before it (a scenario's numbers do not depend on the batch it runs in). ``chunk_size`` 16384
+    and ``n`` 10^6: 62 chunks of 16130, the last one running 60 scenarios twice; before, 61 of
+    16384 and one of 576, two programs per device.
+    """
+    count = -(-n // chunk_size)
+    size = -(-n // count) if n else 0
+    for c in range(count):
+        start, stop = c * size, min(n, (c + 1) * size)
+        yield start, stop, max(0, stop - size)

@@ -8,18 +8,22 @@ full command (u_max extending, u_min retracting) through the closed loop's plant
 sample at which the rod reaches the settling band's near edge bounds every controller's settling
 time from below (ngmpc_jax.bounds, docs/physics-plant.md). Prints the percentiles per distance and
 pooled as the Monte Carlo pools settling times, and the share of (rig, distance) pairs slower than
-``--target``: if that share exceeds 5 %, no controller within the limits meets a settling p95 of
-``--target``. Writes ``OUT/bound.json`` and ``OUT/arrival.csv`` (one row per rig).
+``--target``: if the pooled p95 is above ``--target``, no controller within the limits gets a
+settling p95 of ``--target`` or less, counting a move that never settles as over it (the Monte
+Carlo leaves those out of its percentiles and fails them as ``not_settled``). Writes
+``OUT/bound.json`` and ``OUT/arrival.csv`` (one row per rig). A linear model with end stops or
+friction is refused (ngmpc_jax.bounds says why).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="settling_bound", description=__doc__.splitlines()[0])
+    from ngmpc_cli.parser import _Parser   # ngmpc's parser: a usage error is one line, exit 2
+
+    ap = _Parser(prog="settling_bound", description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("--n", type=int, default=1000, help="rigs, in [1, 10,000,000] (default 1000)")
     ap.add_argument("--seed", type=int, default=0, help="the Monte Carlo's seed, in [0, 2^32)")
@@ -46,17 +50,18 @@ def _run(args) -> int:
     import ngmpc_jax as ng
     from ngmpc_jax.bounds import arrival_summary, full_command_arrival
     from ngmpc_jax.io import OutputError, atomic_dir, atomic_write_text, write_json
+    from ngmpc_jax.scenarios import distance_labels
 
     try:
         cfg = ng.load_config(args.config, args.overrides)
-        with atomic_dir(args.out, overwrite=args.overwrite) as tmp:
+        with atomic_dir(args.out, command="settling_bound", overwrite=args.overwrite) as tmp:
             t = full_command_arrival(cfg, n=args.n, seed=args.seed)
             dist = list(cfg.experiment.distances_mm)
             s = arrival_summary(t, dist, args.target)
             s.update(config=args.config, overrides=list(args.overrides), seed=args.seed,
                      package_version=ng.__version__)
             write_json(tmp / "bound.json", s)
-            head = "scenario," + ",".join(f"arrival_s@{d:g}" for d in dist)
+            head = "scenario," + ",".join(f"arrival_s@{d}" for d in distance_labels(dist))
             rows = [f"{i}," + ",".join("inf" if not np.isfinite(x) else f"{x:.4f}" for x in t[i]) for i in range(t.shape[0])]
             atomic_write_text(tmp / "arrival.csv", "\n".join([head, *rows]) + "\n")
     except (ng.ConfigError, OutputError) as exc:
@@ -68,9 +73,9 @@ def _run(args) -> int:
         print(f"{d:>6} mm: full-command arrival p5 {fmt(st['p5'])} p50 {fmt(st['p50'])} p95 {fmt(st['p95'])} s{over(st)}")
     st = s["pooled"]
     print(f"pooled: p95 {fmt(st['p95'])} s{over(st)}; wrote {args.out}/bound.json and arrival.csv")
-    if args.target is not None and st["share_over_target"] > 0.05:
-        print(f"no controller within [{cfg.mpc.u_min:g}, {cfg.mpc.u_max:g}] counts can settle these rigs with "
-              f"a settling p95 of {args.target:g} s", flush=True)
+    if args.target is not None and (st["p95"] is None or st["p95"] > args.target):
+        print(f"no controller within [{cfg.mpc.u_min:g}, {cfg.mpc.u_max:g}] counts settles these rigs with a settling "
+              f"p95 of {args.target:g} s or less (a move that never settles counted as over it)", flush=True)
     return 0
 
 

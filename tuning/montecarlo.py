@@ -38,6 +38,7 @@ from ngmpc_jax.metrics import FAILURE_REASONS, METRIC_NAMES, failure_reasons
 from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
+from ngmpc_jax.scenarios import chunks, distance_labels  # noqa: F401  (re-exported: the chunks of a Monte Carlo)
 from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
                                  perturbation_static, simulated_plant)
 
@@ -75,34 +76,6 @@ def step_distances(cfg) -> np.ndarray:
         return np.asarray(cfg.experiment.distances_mm, np.float64)
     r = np.asarray([p[1] for p in cfg.experiment.profile], np.float64)
     return np.diff(np.r_[cfg.experiment.start_mm, r])
-
-
-def distance_labels(dist) -> list:
-    """Column labels of the distances (``50``; a repeated move gets ``#2``, ``#3`` ...)."""
-    seen, out = {}, []
-    for d in dist:
-        key = f"{d:g}"
-        seen[key] = seen.get(key, 0) + 1
-        out.append(key if seen[key] == 1 else f"{key}#{seen[key]}")
-    return out
-
-
-def chunks(n: int, chunk_size: int):
-    """The Monte Carlo's chunks of ``n`` scenarios: ``(start, stop, first)`` per chunk, where
-    ``[start, stop)`` are the scenarios it scores and ``[first, stop)`` those it runs.
-
-    All chunks run the same number of scenarios, so the rollout compiles once: as many chunks as
-    ``chunk_size`` needs, of equal size ``ceil(n / chunks)``; the last one, short by fewer
-    scenarios than there are chunks, starts early and runs again a few scenarios of the chunk
-    before it (a scenario's numbers do not depend on the batch it runs in). ``chunk_size`` 16384
-    and ``n`` 10^6: 62 chunks of 16130, the last one running 60 scenarios twice; before, 61 of
-    16384 and one of 576, two programs per device.
-    """
-    count = -(-n // chunk_size)
-    size = -(-n // count) if n else 0
-    for c in range(count):
-        start, stop = c * size, min(n, (c + 1) * size)
-        yield start, stop, max(0, stop - size)
 
 
 def run_montecarlo(cfg: Config, params, n: int, seed: int, *, progress: bool = True,
