@@ -73,8 +73,8 @@ def _closed_loop(cfg, name, params, scen):
 
 @pytest.mark.parametrize("config,n,overrides,start", [
     (PAPER, 32, ["experiment.duration_s=4.0", *LINEAR], 0.0),
-    (PAPER, 16, ["experiment.duration_s=3.0", *LINEAR, "experiment.start_mm=160.0",
-                 "experiment.distances_mm=[-50.0, -100.0]"], 160.0),
+    pytest.param(PAPER, 16, ["experiment.duration_s=3.0", *LINEAR, "experiment.start_mm=160.0",
+                             "experiment.distances_mm=[-50.0, -100.0]"], 160.0, marks=pytest.mark.slow),
     (PHYSICS, 12, ["experiment.duration_s=4.0", 'physics_plant.friction="exact"'], 0.0),
     pytest.param(PHYSICS, 6, ["experiment.duration_s=3.0", 'physics_plant.friction="exact"',
                               "physics_plant.initial_position_mm=30.0", "experiment.distances_mm=[5.0, 90.0]"], 30.0,
