@@ -46,7 +46,8 @@ from .scenarios import (ScenarioSet, chunks, distance_labels, draw_scenarios, pe
 
 __all__ = ["full_command_arrival", "arrival_summary"]
 
-_NEVER = 1e300
+_NEVER = 1e300   # "never reached" inside the percentiles (inf would interpolate to nan)
+
 
 def _arrival(plant, pert, pstatic, start, r, u, band, steps: int):
     """First sample index ``k`` with the rod at or past the near edge of ``r +- band |r - start|``
@@ -58,8 +59,8 @@ def _arrival(plant, pert, pstatic, start, r, u, band, steps: int):
 
     def body(c, k):
         xp, first = c
-        inside = sgn * (plants.output(pl, xp) - r) >= -band * d
-        first = jnp.where((first == steps) & inside, k, first)
+        reached = sgn * (plants.output(pl, xp) - r) >= -band * d
+        first = jnp.where((first == steps) & reached, k, first)
         return (plants.step(pl, pert, pstatic, xp, u), first), None
 
     init = (plants.init(pl, pstatic, start), jnp.asarray(steps, jnp.int32))
