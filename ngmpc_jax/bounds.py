@@ -79,12 +79,12 @@ def _linear_refusal(cfg, scen: ScenarioSet, steps: int) -> str | None:
     Ap = scen.Ap if scen.Ap is not None else Ap[None]
     Bp = (scen.Bp if scen.Bp is not None else Bp.reshape(1, -1, 1)).reshape(Ap.shape[0], -1)
     Cp = (scen.Cp if scen.Cp is not None else Cp.reshape(1, 1, -1)).reshape(Ap.shape[0], -1)
-    x, worst = Bp, 0.0
+    x, low, peak = Bp, np.zeros(len(Ap)), np.zeros(len(Ap))
     for _ in range(steps):   # the impulse response Cp Ap^j Bp of every scenario's model
         h = np.einsum("si,si->s", Cp, x)
-        worst = min(worst, float(h.min()) / max(float(np.abs(h).max()), 1e-300))
+        low, peak = np.minimum(low, h), np.maximum(peak, np.abs(h))
         x = np.einsum("sij,sj->si", Ap, x)
-    if worst < -1e-9:
+    if np.any(low < -1e-9 * np.maximum(peak, 1e-300)):   # negative beyond round-off, relative to each model's peak
         return "plant.Ap, plant.Bp, plant.Cp: the impulse response goes negative (a model that can ring)"
     return None
 

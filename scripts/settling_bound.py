@@ -21,7 +21,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from ngmpc_cli.parser import _Parser   # ngmpc's parser: a usage error is one line, exit 2
+    from ngmpc_cli.parser import MAX_SCENARIOS, SEED_LIMIT, _Parser   # ngmpc's limits; a usage error is one line, exit 2
 
     ap = _Parser(prog="settling_bound", description=__doc__.splitlines()[0])
     ap.add_argument("config")
@@ -32,8 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--overwrite", action="store_true", help="replace OUT even if it holds other files")
     args = ap.parse_args(argv)
-    for name, ok, rule in (("--n", 1 <= args.n <= 10_000_000, "in [1, 10,000,000]"),
-                           ("--seed", 0 <= args.seed < 2**32, "in [0, 2^32)"),
+    for name, ok, rule in (("--n", 1 <= args.n <= MAX_SCENARIOS, f"in [1, {MAX_SCENARIOS:,}]"),
+                           ("--seed", 0 <= args.seed < SEED_LIMIT, "in [0, 2^32)"),
                            ("--target", args.target is None or 0.0 < args.target < float("inf"), "positive, finite")):
         if not ok:
             print(f"settling_bound: error: {name} must be {rule}", file=sys.stderr)

@@ -38,9 +38,8 @@ from ngmpc_jax.metrics import FAILURE_REASONS, METRIC_NAMES, failure_reasons
 from ngmpc_jax.model import plant_from_config
 from ngmpc_jax.stability import perturbed_loop_stable
 
-from ngmpc_jax.scenarios import chunks, distance_labels  # noqa: F401  (re-exported: the chunks of a Monte Carlo)
-from ngmpc_jax.scenarios import (ScenarioSet, draw_scenarios, linear_plants, perturbation_arrays,
-                                 perturbation_static, simulated_plant)
+from ngmpc_jax.scenarios import (ScenarioSet, chunks, distance_labels, draw_scenarios, linear_plants,
+                                 perturbation_arrays, perturbation_static, simulated_plant)
 
 __all__ = ["MonteCarloResult", "chunks", "run_montecarlo", "summarise", "FAILURE_REASONS", "scenarios_csv", "write_outputs",
            "summary_line", "shown"]
