@@ -25,10 +25,27 @@ def median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return statistics.median(times), times
 
 
+def caches_kb() -> dict:
+    """``{"l1d_kb": .., "l2_kb": .., "l3_kb": ..}`` of core 0, from Linux's sysfs ({} elsewhere)."""
+    from pathlib import Path
+
+    out = {}
+    for d in sorted(Path("/sys/devices/system/cpu/cpu0/cache").glob("index*")):
+        try:
+            level, kind, size = ((d / f).read_text().strip() for f in ("level", "type", "size"))
+        except OSError:
+            continue
+        if kind == "Instruction" or not size.endswith("K"):
+            continue
+        out[f"l{level}{'d' if kind == 'Data' else ''}_kb"] = int(size[:-1])
+    return out
+
+
 def machine() -> dict:
     import jax
 
     return {
+        **caches_kb(),
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),

@@ -38,7 +38,7 @@ from pathlib import Path
 
 from ._common import emit, machine
 
-NB = 256  # scenarios per block: 256 x ~90 bytes of loop state stays in a 48 KB L1
+NB = 256  # scenarios per block: 256 x 82 bytes of loop state (float32; state_bytes / 2) stay in a 32 KB L1
 
 SOURCE = r"""
 #include <math.h>
@@ -176,6 +176,22 @@ int main(int argc, char **argv) {
 }
 """
 
+# The loop's arrays, as the per-scenario loop reads (r) and writes (w) them: its memory traffic per
+# scenario-step, all of it within one L1-sized block (the JAX rollout's kernels pass theirs
+# through memory, benchmarks/loop_profile.py counts them).
+ARRAYS = {"double": {"x0": "rw", "x1": "rw", "x2": "rw"},
+          "real": {"h0": "rw", "h1": "rw", "h2": "rw", "h3": "rw", "up": "rw", "r": "r", "yprev": "rw",
+                   "t10": "rw", "t90": "rw", "ymax": "rw", "ess": "rw", "umax": "rw", "ssmax": "rw",
+                   "ssmin": "rw"},
+          "int": {"last": "rw"}}
+
+
+def state_bytes(dtype: str) -> int:
+    """Bytes per scenario-step the C loop reads and writes (:data:`ARRAYS`)."""
+    size = {"double": 8, "real": 4 if dtype == "float32" else 8, "int": 4}
+    return sum(size[t] * len(mode) for t, arrays in ARRAYS.items() for mode in arrays.values())
+
+
 FLAGS = ["-std=gnu11", "-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"]
 METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_mm", "max_abs_u_pwm",
            "peak_to_peak_mm")
@@ -275,7 +291,8 @@ def run_c_loop(config: str, batch: int, steps: int, repeats: int, dtype: str, de
     med = statistics.median(runs)
     out = {"benchmark": "c_loop", "scenario_steps_per_s": batch * steps / med, "batch": batch, "steps": steps,
            "dtype": dtype, "dense": dense, "threads": int(last[1]), "median_s": med, "times_s": runs,
-           "mean_overshoot_pct": float(last[3]), "mean_settling_s": float(last[5]), "block": NB, **vec,
+           "mean_overshoot_pct": float(last[3]), "mean_settling_s": float(last[5]), "block": NB,
+           "state_bytes_per_scenario_step": state_bytes(dtype), **vec,
            "compiler": " ".join(cmd)}
     if per is not None:
         out["metrics"] = per

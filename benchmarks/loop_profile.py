@@ -21,6 +21,14 @@ config's tuning batch): candidates ``vmap``-ed over scenarios that share their r
 arrays of two batch axes meet arrays of one. Its scanned step is the innermost loop (the
 checkpointed block of ``tuning.checkpoint_every`` samples), and the work per scenario-step is
 per candidate and scenario. ``n_constrained`` 1 only there (no loop inside the step).
+
+``--gradient`` compiles the tuning objective and its reverse-mode gradient as
+``benchmarks.gradient`` times them (``--scenarios``, ``--steps``, ``--checkpoint-every``) and
+counts the work per scenario-step of each: the objective's scan body against the gradient's
+loops (the forward scan that stores one carry per checkpointed block, the block recomputed with
+its residuals stored, the transposed block, and the per-block step of the backward scan, divided
+by the block's length), with the gradient over the objective in ops, kernels and bytes: the
+arithmetic the timed ratio cannot beat, and what it pays on top.
 """
 
 from __future__ import annotations
@@ -76,19 +84,44 @@ def _nested(comps: dict, body: str, depth: int = 1) -> list:
     return out
 
 
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
+          "s64": 8, "u64": 8, "f64": 8}
+
+
+def _per_scenario_bytes(shape: str, batch: int) -> int:
+    """Bytes per scenario of an HLO array type such as ``f32[1032]{0}``: arrays whose leading
+    dimension is the batch (scalars and the design's small matrices count 0)."""
+    m = re.match(r"(\w+)\[(\d+)(?:,(\d+))?\]", shape)
+    if not m or int(m.group(2)) != batch:
+        return 0
+    return _BYTES.get(m.group(1), 0) * (int(m.group(3)) if m.group(3) else 1)
+
+
 def _body_stats(comps: dict, body: str) -> dict:
-    fusions, copies, ops, per_kernel = 0, 0, Counter(), []
-    for line in comps[body].splitlines():
-        m = re.search(r"= (\S+) fusion\(.*?calls=%?([\w.\-]+)", line)
+    """Kernels, copies and elementwise work per pass of ``body``, and the bytes per scenario its
+    kernels and copies read and write in memory (each kernel's operands and result: what
+    passes between kernels through the caches, where a C loop keeps it in registers)."""
+    lines = comps[body].splitlines()
+    types = {d.group(1): d.group(2) for x in lines if (d := re.match(r"\s*(?:ROOT )?(%[\w.\-]+) = (\S+) ", x))}
+    batches = Counter(int(b.group(1)) for t in types.values() if (b := re.match(r"\w+\[(\d+)\]", t)))
+    batch = batches.most_common(1)[0][0] if batches else 0
+    fusions, copies, moved, ops, per_kernel = 0, 0, 0, Counter(), []
+    for line in lines:
+        m = re.search(r"= (\S+) fusion\((.*?)\), kind=.*?calls=%?([\w.\-]+)", line)
+        c = re.search(r"= (\w+\[\d+\]\S*) copy\((%[\w.\-]+)\)", line)
         if m and re.match(r"\w+\[\d+(,\d+)?\]", m.group(1)):
-            ins = [x for x in comps.get(m.group(2), "").splitlines() if "=" in x and not _NOT_WORK.search(x)]
+            ins = [x for x in comps.get(m.group(3), "").splitlines() if "=" in x and not _NOT_WORK.search(x)]
             fusions += 1
             per_kernel.append(len(ins))
             ops.update(o.group(1) for x in ins if (o := re.search(r"= \S+ ([a-z][\w\-]*)\(", x)))
-        elif re.search(r"= \w+\[\d+\]\S* copy\(", line):
+            operands = re.findall(r"%[\w.\-]+", m.group(2))
+            moved += _per_scenario_bytes(m.group(1), batch) + sum(_per_scenario_bytes(types.get(o, ""), batch)
+                                                                  for o in operands)
+        elif c:
             copies += 1
+            moved += 2 * _per_scenario_bytes(c.group(1), batch)
     return {"kernels_per_sample": fusions, "copies_per_sample": copies, "ops_per_scenario_step": sum(per_kernel),
-            "ops_per_kernel": per_kernel, "op_counts": dict(ops.most_common())}
+            "bytes_per_scenario_step": moved, "ops_per_kernel": per_kernel, "op_counts": dict(ops.most_common())}
 
 
 def main(argv=None) -> int:
@@ -100,10 +133,16 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--population", type=int, default=0, metavar="P",
                     help="profile the population evaluator's program for a generation of P candidates instead")
+    ap.add_argument("--gradient", action="store_true",
+                    help="profile the tuning objective against its reverse-mode gradient instead")
+    ap.add_argument("--scenarios", type=int, default=4096, help="with --gradient: as benchmarks.gradient")
+    ap.add_argument("--checkpoint-every", type=int, default=10, help="with --gradient: tuning.checkpoint_every")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.population and args.n_constrained != 1:
-        ap.error("--population profiles n_constrained 1 only")
+    if (args.population or args.gradient) and args.n_constrained != 1:
+        ap.error("--population and --gradient profile n_constrained 1 only")
+    if args.population and args.gradient:
+        ap.error("--population or --gradient, not both")
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["XLA_FLAGS"] = f"--xla_dump_to={tmp} --xla_force_host_platform_device_count=1"
         import jax
@@ -112,6 +151,14 @@ def main(argv=None) -> int:
         import ngmpc_jax as ng
 
         cfg = ng.load_config(args.config, [f"mpc.n_constrained={args.n_constrained}"])
+        if args.gradient:
+            out = {"benchmark": "loop_profile", "gradient": True, "backend": jax.default_backend(),
+                   **_gradient(args)}
+            return emit(out, args.json, f"gradient / objective per scenario-step: {out['ops_ratio']:.2f}x the "
+                        f"elementwise ops ({out['gradient']['ops_per_scenario_step']:.0f} / "
+                        f"{out['objective']['ops_per_scenario_step']}), {out['kernels_ratio']:.2f}x the kernels "
+                        f"({out['gradient']['kernels_per_sample']:.1f} / {out['objective']['kernels_per_sample']}), "
+                        f"{out['bytes_ratio']:.2f}x the bytes moved")
         if args.population:
             stats = _population(cfg, args.population, Path(tmp))
             out = {"benchmark": "loop_profile", "population": args.population, "dtype": cfg.tuning.dtype,
@@ -132,6 +179,58 @@ def main(argv=None) -> int:
                 f"per sample, {out['ops_per_scenario_step']} elementwise ops per scenario-step ({args.dtype})"
                 + "".join(f"; inner loop {i + 1} (depth {x['depth']}): {x['kernels_per_sample']} kernels, "
                           f"{x['ops_per_scenario_step']} ops per pass" for i, x in enumerate(out["inner_loops"])))
+
+
+def _gradient(args) -> dict:
+    """The objective's and the reverse-mode gradient's loops, as :mod:`benchmarks.gradient` builds them."""
+    import jax
+
+    import ngmpc_jax as ng
+    from tuning.problem import make_problem
+    from tuning.tuner import value_and_grad
+
+    cfg = ng.load_config(args.config, [f"experiment.duration_s={args.steps * 0.01!r}",
+                                       f"tuning.checkpoint_every={args.checkpoint_every}"])
+    n_plants = max(0, round(args.scenarios / len(cfg.experiment.distances_mm)) - 1)
+    prob = make_problem(cfg, n_plants=n_plants, smooth=True)
+    theta, data = prob.theta0(), prob.data()
+    loss = jax.jit(lambda t, d: prob.loss(t, d)[0])
+    grad = jax.jit(lambda t, d: value_and_grad(lambda x: prob.loss(x, d), "reverse")(t))
+    block = max(prob.remat, 1)
+
+    def loops(fn):
+        hlo = fn.lower(theta, data).compile().as_text()
+        comps = _computations(hlo)
+        out = []
+        for b in dict.fromkeys(_WHILE_BODY.findall(hlo)):
+            st = _body_stats(comps, b)
+            trip = re.search(r"body=%?" + re.escape(b) + r",.*?known_trip_count\":\{\"n\":\"(\d+)", hlo)
+            out.append({**st, "trip_count": int(trip.group(1)) if trip else None})
+        return out
+
+    # the objective: its scan (the loop run once per sample, the one with the most work)
+    lo = max(loops(loss), key=lambda x: x["ops_per_scenario_step"])
+    # the gradient: every loop that runs per sample (trip count steps or a block's length) or per
+    # block (trip count steps / block), the latter spread over the block's samples
+    per_sample, parts = {"kernels_per_sample": 0.0, "ops_per_scenario_step": 0.0, "bytes_per_scenario_step": 0.0}, []
+    for x in loops(grad):
+        n = x["trip_count"]
+        if n == args.steps or (block > 1 and n == block):
+            w = 1.0
+        elif block > 1 and n == args.steps // block:
+            w = 1.0 / block
+        else:
+            continue  # the small design loops (Laguerre recursions, the observer's pole placement)
+        parts.append({k: x[k] for k in ("trip_count", "kernels_per_sample", "ops_per_scenario_step",
+                                        "bytes_per_scenario_step")} | {"weight": w})
+        for k in per_sample:
+            per_sample[k] += w * x[k]
+    strip = lambda x: {k: v for k, v in x.items() if k in per_sample}  # noqa: E731
+    return {"scenarios": prob.batch.size, "steps": args.steps, "checkpoint_every": prob.remat,
+            "dtype": cfg.tuning.dtype, "objective": strip(lo), "gradient": per_sample, "gradient_loops": parts,
+            "ops_ratio": per_sample["ops_per_scenario_step"] / lo["ops_per_scenario_step"],
+            "kernels_ratio": per_sample["kernels_per_sample"] / lo["kernels_per_sample"],
+            "bytes_ratio": per_sample["bytes_per_scenario_step"] / max(lo["bytes_per_scenario_step"], 1)}
 
 
 def _population(cfg, P: int, tmp: Path) -> dict:

@@ -7,7 +7,14 @@ samples of NG-CMPC at ``n_constrained = 1``, streaming metrics, chunked as
 ``ngmpc montecarlo`` does, with every device (on a CPU, one forced host device
 per core unless ``--devices`` says otherwise). Reports wall time (compile
 included; the drawing of scenarios and the Jury test too), scenarios/s and
-scenario-steps/s.
+scenario-steps/s, and the same for a second, warm call (``warm_*``: compiled programs
+reused; ``--warm 0`` skips it).
+
+``--cores K`` pins the process to its first ``K`` cores before JAX starts (Linux), so that
+one device on one core can be set against one device on every core: on a CPU one device
+already runs a program's independent kernels on every core's thread (XLA's thunk executor),
+so ``devices`` devices can at best run ``devices`` x the one-core rate, and that over the
+one-device rate bounds what more devices can gain on this machine.
 """
 
 from __future__ import annotations
@@ -26,8 +33,17 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=16384)
     ap.add_argument("--devices", type=int, default=None)
     ap.add_argument("--config", default="configs/paper.toml")
+    ap.add_argument("--cores", type=int, default=None, help="pin the process to its first K cores (Linux)")
+    ap.add_argument("--warm", type=int, default=1, choices=[0, 1], help="also time a second, warm call (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.cores is not None:
+        import os
+
+        cores = sorted(os.sched_getaffinity(0))
+        if not 1 <= args.cores <= len(cores):
+            ap.error(f"--cores must be between 1 and the {len(cores)} cores this process may use")
+        os.sched_setaffinity(0, cores[:args.cores])
     force_host_devices(args.devices)
 
     import jax
@@ -46,6 +62,14 @@ def main(argv=None) -> int:
     res = run_montecarlo(cfg, params, args.n, 0, progress=False)
     wall = time.perf_counter() - t0
     s = summarise(res, controller="ng-cmpc", config=args.config, package_version=ng.__version__)
+    warm = None
+    if args.warm:
+        t0 = time.perf_counter()
+        again = run_montecarlo(cfg, params, args.n, 0, progress=False)
+        warm = time.perf_counter() - t0
+        if summarise(again, controller="ng-cmpc", config=args.config,
+                     package_version=ng.__version__)["failure_rate"] != s["failure_rate"]:
+            raise SystemExit("montecarlo benchmark: the warm call gave other numbers than the first")
     out = {
         "benchmark": "montecarlo",
         "n_scenarios": args.n,
@@ -56,11 +80,14 @@ def main(argv=None) -> int:
         "scenarios_per_s": args.n / wall,
         "scenario_steps_per_s": args.n * args.steps / wall,
         "failure_rate": s["failure_rate"],
+        "cores": len(__import__("os").sched_getaffinity(0)),
+        **({"warm_s": warm, "warm_scenario_steps_per_s": args.n * args.steps / warm} if warm else {}),
         **machine(),
     }
     return emit(out, args.json, f"montecarlo: {args.n} scenarios x {args.steps} steps in {wall:.1f} s on {out['devices']} device(s) "
           f"({out['scenarios_per_s']:.3g} scenarios/s, {out['scenario_steps_per_s']:.3g} scenario-steps/s; "
-          f"failure rate {100 * s['failure_rate']:.2f} %)")
+          f"failure rate {100 * s['failure_rate']:.2f} %)"
+          + (f"; warm call {warm:.1f} s ({out['warm_scenario_steps_per_s']:.3g} scenario-steps/s)" if warm else ""))
 
 
 if __name__ == "__main__":

@@ -28,12 +28,16 @@ FULL = {
     "numpy_loop": ["numpy_loop", "--steps", "2000"],
     "gradient": ["gradient", "--scenarios", "4096", "--steps", "2000"],
     "montecarlo_1": ["montecarlo", "--n", "200000", "--steps", "2000", "--devices", "1"],
+    "montecarlo_1_core": ["montecarlo", "--n", "200000", "--steps", "2000", "--devices", "1", "--cores", "1"],
     "montecarlo_all": ["montecarlo", "--n", "200000", "--steps", "2000"],
     "montecarlo_physics": ["montecarlo", "--config", "configs/physics.toml", "--n", "32768", "--steps", "2000"],
     "realtime": ["realtime", "--steps", "10000", "--n-constrained", "3"],
     "export": ["export"],
     "compile": ["compile"],
     "tuning": ["tuning", "--end-to-end"],
+    "profile": ["loop_profile"],
+    "profile_f64": ["loop_profile", "--dtype", "float64"],
+    "profile_gradient": ["loop_profile", "--gradient", "--scenarios", "4096", "--steps", "2000"],
 }
 QUICK = {
     "rollout_f32": ["rollout", "--batch", "64", "--steps", "50", "--repeats", "1"],
@@ -45,12 +49,16 @@ QUICK = {
     "numpy_loop": ["numpy_loop", "--steps", "50"],
     "gradient": ["gradient", "--scenarios", "12", "--steps", "40", "--repeats", "1"],
     "montecarlo_1": ["montecarlo", "--n", "40", "--steps", "50", "--chunk", "16", "--devices", "1"],
+    "montecarlo_1_core": ["montecarlo", "--n", "40", "--steps", "50", "--chunk", "16", "--devices", "1", "--cores", "1"],
     "montecarlo_all": ["montecarlo", "--n", "40", "--steps", "50", "--chunk", "16"],
     "montecarlo_physics": ["montecarlo", "--config", "configs/physics.toml", "--n", "24", "--steps", "50", "--chunk", "16"],
     "realtime": ["realtime", "--steps", "200"],
     "export": ["export", "--repeats", "2", "--verify-repeats", "1"],
     "compile": ["compile"],
     "tuning": ["tuning", "--steps", "40", "--repeats", "1", "--restarts", "2"],
+    "profile": ["loop_profile", "--batch", "16", "--steps", "10"],
+    "profile_f64": ["loop_profile", "--batch", "16", "--steps", "10", "--dtype", "float64"],
+    "profile_gradient": ["loop_profile", "--gradient", "--scenarios", "12", "--steps", "40"],
 }
 
 
@@ -71,61 +79,113 @@ def run_all(cmds: dict, log) -> dict:
 
 
 def targets(r: dict) -> list[tuple]:
+    """``(name, measured, wanted, met, yardstick)`` of every target, from one run's results."""
     roll, c, npl = r["rollout_f32"]["scenario_steps_per_s"], r["c_loop"]["scenario_steps_per_s"], r["numpy_loop"]["steps_per_s"]
+    roll64, c64 = r["rollout_f64"]["scenario_steps_per_s"], r["c_loop_f64"]["scenario_steps_per_s"]
     nc3 = r["rollout_nc3"]["scenario_steps_per_s"]
     g = r["gradient"]
     ex = r["export"]["cases"]
     c_p99_us = max(v["c_p99_ns"] for v in ex.values()) / 1e3
     size = f"B {r['rollout_f32']['batch']}, T {r['rollout_f32']['steps']}"
-    return [
-        (f"rollout / vectorised C loop ({size}, n_c 1, float32 both)", roll / c, ">= 0.5", roll / c >= 0.5),
-        ("rollout / NumPy + piqp loop, per scenario-step", roll / npl, ">= 10000", roll / npl >= 1e4),
-        ("rollout n_c 3 / rollout n_c 1", nc3 / roll, ">= 0.25", nc3 / roll >= 0.25),
-        ("reverse-mode gradient / objective (8 params)", g["reverse_over_loss"], "<= 4", g["reverse_over_loss"] <= 4),
+    m1, mall = r["montecarlo_1"], r["montecarlo_all"]
+    nd = mall["devices"]
+    mc = mall["scenario_steps_per_s"] / m1["scenario_steps_per_s"]
+    out = [
+        (f"rollout / vectorised C loop ({size}, n_c 1, float32 both)", roll / c, ">= 0.5", roll / c >= 0.5,
+         "`c_loop` float32: the same loop in C, vectorised (gcc's report), both cores"),
+        (f"rollout / vectorised C loop ({size}, n_c 1, float64 both)", roll64 / c64, ">= 0.5", roll64 / c64 >= 0.5,
+         "`c_loop_f64`: the same C loop with the controller in double"),
+        ("rollout / NumPy + piqp loop, per scenario-step", roll / npl, ">= 10000", roll / npl >= 1e4,
+         "`numpy_loop`: one scenario at a time, the QP by qpsolvers + piqp"),
+        ("rollout n_c 3 / rollout n_c 1", nc3 / roll, ">= 0.25", nc3 / roll >= 0.25,
+         "the same rollout with the clip (n_c 1)"),
+        ("reverse-mode gradient / objective (8 params)", g["reverse_over_loss"], "<= 4", g["reverse_over_loss"] <= 4,
+         "one objective evaluation, alternated with the gradient in one process"),
         (f"gradient peak memory at B {g['batch']}, T {g['steps']} (MB)", g["reverse_peak_rss_mb"], "< 2048",
-         g["reverse_peak_rss_mb"] < 2048),
-        ("rollout compile (s)", r["compile"]["rollout_compile_s"], "< 5", r["compile"]["rollout_compile_s"] < 5),
-        ("real-time step p99, Python + piqp (us)", r["realtime"]["p99_us"], "< 200", r["realtime"]["p99_us"] < 200),
-        ("real-time step p99, generated C (us)", c_p99_us, "< 2", c_p99_us < 2),
-        ("Monte Carlo with the physics plant (scenario-steps/s)", r["montecarlo_physics"]["scenario_steps_per_s"],
-         ">= 1e6", r["montecarlo_physics"]["scenario_steps_per_s"] >= 1e6),
+         g["reverse_peak_rss_mb"] < 2048, "peak resident memory of the gradient's own process"),
+        (f"Monte Carlo, {nd} devices / 1 device, compile included", mc, ">= 1.8", mc >= 1.8,
+         "`montecarlo_1`: the same run on one device"),
     ]
+    if "warm_scenario_steps_per_s" in m1 and "warm_scenario_steps_per_s" in mall:
+        w = mall["warm_scenario_steps_per_s"] / m1["warm_scenario_steps_per_s"]
+        out.append((f"Monte Carlo, {nd} devices / 1 device, warm", w, ">= 1.8", w >= 1.8,
+                    "the same run's second call on one device"))
+    out += [
+        ("rollout compile (s)", r["compile"]["rollout_compile_s"], "< 5", r["compile"]["rollout_compile_s"] < 5,
+         "first call minus second, fresh process"),
+        ("real-time step p99, Python + piqp (us)", r["realtime"]["p99_us"], "< 200", r["realtime"]["p99_us"] < 200,
+         "wall clock per step"),
+        ("real-time step p99, generated C (us)", c_p99_us, "< 2", c_p99_us < 2, "wall clock per step"),
+        ("Monte Carlo with the physics plant (scenario-steps/s)", r["montecarlo_physics"]["scenario_steps_per_s"],
+         ">= 1e6", r["montecarlo_physics"]["scenario_steps_per_s"] >= 1e6, "absolute"),
+    ]
+    return out
 
 
-_MISS_NOTES = {
-    "rollout / NumPy + piqp loop, per scenario-step":
-        "The NumPy loop spends about 70 % of its time inside `qpsolvers.solve_qp` (problem set-up and a piqp call "
-        "for a 3-variable QP), so it is slow for reasons that have little to do with the loop. The vectorised C "
-        "loop (first target) is itself only about 1e4x the NumPy loop here, so 1e4x asks the rollout to match "
-        "the C loop.",
-    "rollout / vectorised C loop":
-        "The C loop is what this CPU does on this loop: structure of arrays, L1-sized blocks, every operation of "
-        "the per-scenario loop in 512-bit vectors (gcc's vectorisation report is in the c_loop JSON), cosh from "
-        "libmvec, the design folded into constants (`--dense` reads it at run time, as the rollout does, and "
-        "measured 10-20 % slower here).",
-    "rollout n_c 3 / rollout n_c 1":
-        "Profile (B 16384, float32): with steps of 1-2 mm, where no limit is ever reached and the search runs no "
-        "iteration, n_c = 3 still ran at 5.7e7 against 1.8e8 for n_c = 1; replacing the search by its unconstrained "
-        "answer gave 1.66e8. So the cost is the control flow itself: a `lax.while_loop` inside the scanned body "
-        "splits XLA's fused loop body into several kernels every sample, iterations or not. Skipping the search for "
-        "the whole batch with a `lax.cond` (a `custom_vmap` rule) measured the same (5.9e7), since the `cond` splits "
-        "the body too. With the limits active (the rise), the loop also runs until the slowest scenario converges.",
-    "reverse-mode gradient / objective":
-        "The ratio is the median of rounds that alternate one objective and one gradient in one process "
-        "(`benchmarks.gradient`); on this 2-core VM the rounds of one run spread from about 2.6x to 6x, and the "
-        "objective's own time by up to 80 %. "
-        "The checkpointed backward pass recomputes each 10-sample block (1x) and runs the transposed loop body "
-        "(about 2-3x the forward body: the smooth metrics' log-sum-exp, sigmoid and square root, and the "
-        "plant's piecewise perturbations).",
-    "gradient peak memory at B":
-        "Reverse mode stores one loop state per checkpointed block; lower `tuning.checkpoint_every` to trade time for memory.",
-    "rollout compile":
-        "",
-    "real-time step p99, Python + piqp":
-        "The tail is the samples where piqp runs (and the exact polish after it) plus Python's own jitter.",
-    "real-time step p99, generated C":
-        "The tail is the samples where the active-set QP iterates.",
-}
+def _why(r: dict, name: str) -> str:
+    """What the run's own profile says about a missed target (numbers from ``r``), or ''."""
+    pr, pr64, pg = r.get("profile"), r.get("profile_f64"), r.get("profile_gradient")
+    if name.startswith("rollout / vectorised C loop") and pr:
+        f64 = "float64" in name
+        p, c, roll = (pr64, r["c_loop_f64"], r["rollout_f64"]) if f64 else (pr, r["c_loop"], r["rollout_f32"])
+        if not p:
+            return ""
+        rate = roll["scenario_steps_per_s"]
+        cb = c.get("state_bytes_per_scenario_step")
+        per_dev = roll["batch"] // max(roll.get("devices", 1), 1)
+        l2 = roll.get("l2_kb")
+        moved_kb = per_dev * p["bytes_per_scenario_step"] / 1024
+        return (f"Per sample the rollout's scanned body runs {p['kernels_per_sample']} kernels with "
+                f"{p['ops_per_scenario_step']} elementwise operations per scenario between them, and the kernels read and "
+                f"write {p['bytes_per_scenario_step']} bytes per scenario in memory (`{p['command']}`): "
+                f"{p['bytes_per_scenario_step'] * rate / 1e9:.0f} GB/s at the measured rate, {moved_kb:,.0f} KB per sample "
+                f"on each device's {per_dev} scenarios"
+                + (f", against a core's {l2} KB L2 cache. " if l2 else ". ")
+                + (f"The C loop reads and writes {cb} bytes per scenario-step, inside blocks of {c.get('block')} scenarios "
+                   f"({c.get('block', 0) * cb // 2048} KB of loop state"
+                   + (f", against a {c['l1d_kb']} KB L1 data cache" if c.get("l1d_kb") else "")
+                   + "), and keeps every intermediate in vector registers. " if cb else "")
+                + "XLA's CPU backend does not fuse the scanned body into one loop over the scenarios: a value used "
+                "by several kernels is either recomputed in each or passed through memory "
+                "(`ngmpc_jax._soa.computed_once` chooses memory for the law), so the rollout moves "
+                + (f"{p['bytes_per_scenario_step'] / cb:.1f}x the C loop's bytes." if cb else "more bytes than the C loop."))
+    if name.startswith("reverse-mode gradient") and pg:
+        o, gr = pg["objective"], pg["gradient"]
+        return (f"The gradient's loops (`{pg['command']}`) run {gr['ops_per_scenario_step']:.0f} elementwise operations per "
+                f"scenario-step against the objective's {o['ops_per_scenario_step']}: **{pg['ops_ratio']:.2f}x the arithmetic** "
+                f"(the forward scan that stores a carry every {pg['checkpoint_every']} samples, the block recomputed with its "
+                f"residuals, the transposed block), in {pg['kernels_ratio']:.2f}x the kernels ({gr['kernels_per_sample']:.0f} "
+                f"against {o['kernels_per_sample']}: each stored residual is a kernel of its own) and {pg['bytes_ratio']:.2f}x "
+                "the bytes. The timed ratio falls between the arithmetic's and the kernels'. Without checkpointing the "
+                "recomputation goes (one forward less) but peak memory passed 2 GB at this size (2.8 GB), and blocks of "
+                "20 and 40 samples measured no better (performance-history.md, 2026-12-24).")
+    if name.startswith("Monte Carlo,") and "devices / 1 device" in name:
+        one, core = r["montecarlo_1"], r.get("montecarlo_1_core")
+        nd = r["montecarlo_all"]["devices"]
+        key = "warm_scenario_steps_per_s" if "warm" in name else "scenario_steps_per_s"
+        if not core or key not in core or key not in one:
+            return ""
+        ceiling = nd * core[key] / one[key]
+        return (f"One device already runs on every core: XLA's CPU runtime starts each kernel whose inputs are ready "
+                f"on the process's thread pool, and the scanned body has independent kernels (the plant's, the "
+                f"observer's, the metrics'). One device pinned to one core (`{core['command']}`) ran "
+                f"{core[key]:.3g} scenario-steps/s against {one[key]:.3g} on all {one.get('cores', nd)} cores, so {nd} devices, "
+                f"at best {nd} x the one-core rate, can reach **{ceiling:.2f}x** one device on this machine. Where each "
+                "device has cores of its own (several GPUs, several hosts) that ceiling does not apply.")
+    if name.startswith("rollout / NumPy"):
+        return ("The NumPy loop spends most of its time inside `qpsolvers.solve_qp` (problem set-up and a piqp call for a "
+                "3-variable QP).")
+    if name.startswith("rollout n_c 3"):
+        return ("n_c 3 enumerates the QP's 27 active sets in branch-free arithmetic at every sample (`ngmpc_jax.qp_enum`) "
+                "and runs the active-set search only where no set passes; `python -m benchmarks.loop_profile "
+                "--n-constrained 3` counts the work per sample.")
+    if name.startswith("gradient peak memory"):
+        return "Reverse mode stores one loop state per checkpointed block; lower `tuning.checkpoint_every` to trade time for memory."
+    if name.startswith("real-time step p99, Python"):
+        return "The tail is the samples where piqp runs (and the exact polish after it) plus Python's own jitter."
+    if name.startswith("real-time step p99, generated C"):
+        return "The tail is the samples where the active-set QP iterates."
+    return ""
 
 
 def _fmt(v) -> str:
@@ -145,9 +205,11 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
          + ".", "",
          "The tuners (the project's against random search, CMA-ES and TPE) are measured apart, by "
          "`python -m benchmarks.tuners`: [tuners.md](tuners.md).", "",
-         "## Targets", "", "| target | measured | wanted | met |", "|---|---|---|---|"]
-    for name, v, want, ok in targets(r):
-        L.append(f"| {name} | {_fmt(float(v))} | {want} | {'yes' if ok else '**no**'} |")
+         "## Targets", "", "Each ratio is measured in this run, both sides on this machine; the last column says what it "
+         "is measured against.", "",
+         "| target | measured | wanted | met | against |", "|---|---|---|---|---|"]
+    for name, v, want, ok, against in targets(r):
+        L.append(f"| {name} | {_fmt(float(v))} | {want} | {'yes' if ok else '**no**'} | {against} |")
     c32, c64 = r["c_loop"], r.get("c_loop_f64")
     vec = lambda c: (f"{c['vector_bytes']}-byte vectors, cosh {'/'.join(c['simd_cosh'])}" if c.get("vectorised")  # noqa: E731
                      else "per-scenario loop NOT vectorised")
@@ -168,6 +230,8 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
     rows += [
             ("NumPy + piqp (qpsolvers), one scenario", npl, "numpy_loop"),
             ("Monte Carlo, 1 device (all perturbations, 1 distance)", r["montecarlo_1"]["scenario_steps_per_s"], "montecarlo_1"),
+            *([("Monte Carlo, 1 device pinned to 1 core", r["montecarlo_1_core"]["scenario_steps_per_s"], "montecarlo_1_core")]
+              if "montecarlo_1_core" in r else []),
             (f"Monte Carlo, {r['montecarlo_all']['devices']} devices", r["montecarlo_all"]["scenario_steps_per_s"], "montecarlo_all"),
             (f"Monte Carlo, physics plant (10 ROS2 sub-steps per sample), {r['montecarlo_physics']['devices']} devices",
              r["montecarlo_physics"]["scenario_steps_per_s"], "montecarlo_physics")]
@@ -210,23 +274,15 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
     co = r["compile"]
     L.append(f"- compile (first call minus second, fresh process): rollout {co['rollout_compile_s']:.2f} s, tuning step "
              f"{co['tuning_step_compile_s']:.2f} s.")
-    missed = [(n, v, w) for n, v, w, ok in targets(r) if not ok]
+    missed = [(n, v, w) for n, v, w, ok, _ in targets(r) if not ok]
     if missed:
-        L += ["", "## Missed targets", ""]
+        L += ["", "## Missed targets, and what the profile says", ""]
         for n, v, w in missed:
-            note = next((t for k, t in _MISS_NOTES.items() if n.startswith(k)), "")
-            L.append(f"- **{n}**: {_fmt(float(v))}, wanted {w}. {note}")
-    L += ["", f"![throughput]({plot.name})", "", "## What the profile showed", "",
-          "- Loop state as tuples of scalars (each a contiguous `(B,)` array under `vmap`) instead of small "
-          "vectors: 2.5e7 -> 1.0e8 scenario-steps/s on one device.",
-          "- The scenario axis is padded to a multiple of 8 per device and away from multiples of 512: XLA's CPU "
-          "code vectorises the batched body fully only for whole vectors, and 4 KB-multiple arrays put the loop "
-          "state in the same cache sets (a gradient over 4095 scenarios took 2.1 s, over 4098 0.91 s).",
-          "- Reverse mode through the 2000-sample scan with the scan checkpointed in blocks of 10 samples: faster "
-          "(less memory traffic) and 2.8 GB -> 0.9 GB peak at 4096 scenarios.",
-          "- Unrolling the scan (2 or 4 samples per iteration) halved throughput; left at 1.",
-          "- The NumPy + piqp loop spends most of its time in qpsolvers/piqp set-up per call; the ratio "
-          "against it depends on that overhead as much as on this project's speed.", ""]
+            L.append(f"- **{n}**: {_fmt(float(v))}, wanted {w}. {_why(r, n)}".rstrip())
+    L += ["", f"![throughput]({plot.name})", "",
+          "How the rollout got here (the loop state as tuples of scalars, padding, the law computed once per sample, "
+          "the QP's active sets enumerated, per-device programs) and every earlier measurement, with what was tried "
+          "and did not help: [performance-history.md](performance-history.md).", ""]
     path.write_text("\n".join(L))
 
 
@@ -272,7 +328,7 @@ def main(argv=None) -> int:
     write_plot(res, plot)
     write_page(res, out, plot)
     if args.json:
-        print(json.dumps({"benchmark": "report", "targets": [[n, float(v), w, bool(ok)] for n, v, w, ok in targets(res)]}))
+        print(json.dumps({"benchmark": "report", "targets": [[n, float(v), w, bool(ok), a] for n, v, w, ok, a in targets(res)]}))
     else:
         print(f"wrote {out} and {plot}" + ("" if args.from_results else f"; raw results in {args.results}"))
     return 0
