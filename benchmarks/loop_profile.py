@@ -5,9 +5,11 @@
 Compiles one small rollout (``--batch`` scenarios, ``--steps`` samples, one device) with
 ``XLA_FLAGS=--xla_dump_to`` and reads the optimised HLO of the scan's while body (the one
 holding the most loops, then the largest): how many ``(B,)``-array kernels (fusions) and
-buffer copies it runs per sample, and the elementwise instructions inside those kernels (parameters, constants,
-broadcasts, bitcasts and tuple accesses not counted), i.e. the work per scenario-step,
-to compare with the ~80 operations of the C loop's body (``benchmarks/c_loop.py``). An
+buffer copies it runs per sample, the elementwise instructions inside those kernels whose result
+has the batch as a dimension (parameters, constants, broadcasts, bitcasts, tuple accesses and
+the kernels' scalar reads of the design not counted), i.e. the work per scenario-step, to
+compare with the C loop's body (``benchmarks/c_loop.py``: about 130 operations per scenario,
+cosh one call), and the bytes per scenario the kernels and copies read and write. An
 instruction that several kernels recompute is counted once per kernel: that duplication
 is what the count is for. ``inner_loops`` gives the same per pass of each loop inside the
 scanned body, at any depth (with ``--n-constrained`` above 1: the QP's run-at-most-once loop,
@@ -88,13 +90,34 @@ _BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, 
           "s64": 8, "u64": 8, "f64": 8}
 
 
-def _per_scenario_bytes(shape: str, batch: int) -> int:
-    """Bytes per scenario of an HLO array type such as ``f32[1032]{0}``: arrays whose leading
-    dimension is the batch (scalars and the design's small matrices count 0)."""
-    m = re.match(r"(\w+)\[(\d+)(?:,(\d+))?\]", shape)
-    if not m or int(m.group(2)) != batch:
+def _shape(t: str):
+    """``(element type, dims)`` of an HLO array type such as ``f32[10,1032]{1,0}``, or ``None``."""
+    m = re.match(r"(\w+)\[([\d,]*)\]", t)
+    return (m.group(1), [int(d) for d in m.group(2).split(",") if d]) if m else None
+
+
+def _per_scenario_bytes(t: str, batch: int) -> int:
+    """Bytes per scenario of an HLO array type: an array with the batch as a dimension counts its
+    element size times the dimensions after the batch (a ``(B, k)`` array k elements per
+    scenario; a ``(T, B)`` stack of per-sample values, which a kernel reads or writes one sample
+    of, one); scalars and the design's small matrices count 0."""
+    sh = _shape(t)
+    if not sh or batch not in sh[1]:
         return 0
-    return _BYTES.get(m.group(1), 0) * (int(m.group(3)) if m.group(3) else 1)
+    dims = sh[1]
+    rest = dims[dims.index(batch) + 1:]
+    n = 1
+    for d in rest:
+        n *= d
+    return _BYTES.get(sh[0], 0) * n
+
+
+def _is_per_scenario(line: str, batch: int) -> bool:
+    """Whether an instruction's result has the batch as a dimension: work done for every
+    scenario, not once per kernel (a scalar slice of the design's gains)."""
+    m = re.search(r"= (\w+\[[\d,]*\])", line)
+    sh = _shape(m.group(1)) if m else None
+    return bool(sh) and batch in sh[1]
 
 
 def _body_stats(comps: dict, body: str) -> dict:
@@ -110,7 +133,8 @@ def _body_stats(comps: dict, body: str) -> dict:
         m = re.search(r"= (\S+) fusion\((.*?)\), kind=.*?calls=%?([\w.\-]+)", line)
         c = re.search(r"= (\w+\[\d+\]\S*) copy\((%[\w.\-]+)\)", line)
         if m and re.match(r"\w+\[\d+(,\d+)?\]", m.group(1)):
-            ins = [x for x in comps.get(m.group(3), "").splitlines() if "=" in x and not _NOT_WORK.search(x)]
+            ins = [x for x in comps.get(m.group(3), "").splitlines()
+                   if "=" in x and not _NOT_WORK.search(x) and _is_per_scenario(x, batch)]
             fusions += 1
             per_kernel.append(len(ins))
             ops.update(o.group(1) for x in ins if (o := re.search(r"= \S+ ([a-z][\w\-]*)\(", x)))

@@ -153,7 +153,8 @@ def test_loop_profile_smoke():
     assert out["kernels_per_sample"] >= 1 and out["ops_per_scenario_step"] >= out["kernels_per_sample"]
     assert len(out["ops_per_kernel"]) == out["kernels_per_sample"]
     # Not a timing: the law computed once per sample (_soa.computed_once), not once per kernel.
-    # 278 on jax 0.10.2's CPU backend; 795 when every observer kernel recomputed it.
+    # 237 on jax 0.10.2's CPU backend (278 counting the kernels' scalar reads of the gains, as the
+    # count did until 2026-12-25); 795 on that count when every observer kernel recomputed it.
     if out["backend"] == "cpu":
         assert out["ops_per_scenario_step"] < 400, out["ops_per_kernel"]
     assert out["inner_loops"] == []  # n_constrained 1: the clip, no loop inside the scan
@@ -163,7 +164,8 @@ def test_loop_profile_of_the_population_evaluator():
     # Not a timing: in the population's program (candidates vmap-ed over scenarios that share their
     # references) the law is computed once per candidate-scenario-step too. 1601 on jax 0.10.2's CPU
     # backend when computed_once's `one` came from the reference (XLA turned x / one into
-    # x * (1 / one), and each plant-state kernel recomputed the law); 499 with it from x's bits.
+    # x * (1 / one), and each plant-state kernel recomputed the law); 499 with it from x's bits
+    # (458 without the kernels' scalar reads of the gains, the count since 2026-12-25).
     out = bench("loop_profile", "--population", 4)
     assert out["population"] == 4 and out["kernels_per_sample"] >= 1
     if out["backend"] == "cpu":
@@ -178,7 +180,8 @@ def test_loop_profile_reports_the_qp_search_inside_the_scan():
     assert all(x["kernels_per_sample"] >= 1 and x["ops_per_scenario_step"] >= x["kernels_per_sample"]
                for x in out["inner_loops"])
     if out["backend"] == "cpu":
-        # What runs at every sample: 502 on jax 0.10.2's CPU backend; 634 when XLA hoisted the
+        # What runs at every sample: 502 on jax 0.10.2's CPU backend (411 without the kernels' scalar
+        # reads of the gains, the count since 2026-12-25); 634 on the old count when XLA hoisted the
         # bounds' arithmetic out of the run-at-most-once loop (868 with the enumeration's bounds too).
         assert out["ops_per_scenario_step"] < 600, out["ops_per_kernel"]
 
@@ -307,6 +310,8 @@ def test_loop_profile_counts_the_bytes_of_a_known_body():
 }
 %fused_b (q0: f32[1032], q1: f32[4,4]) -> f32[1032] {
   %q0 = f32[1032]{0} parameter(0)
+  %q1 = f32[4,4]{1,0} parameter(1)
+  %g = f32[1,1]{1,0} slice(%q1), slice={[0:1], [0:1]}
   %k = f32[] constant(2)
   %b = f32[1032]{0} broadcast(%k), dimensions={}
   ROOT %s = f32[1032]{0} add(%q0, %b)
@@ -324,7 +329,8 @@ def test_loop_profile_counts_the_bytes_of_a_known_body():
 """
     st = loop_profile._body_stats(loop_profile._computations(hlo), "body")
     assert st["kernels_per_sample"] == 2 and st["copies_per_sample"] == 1
-    # kernel a: convert, multiply, convert; kernel b: add (constants and broadcasts are not work)
+    # kernel a: convert, multiply, convert; kernel b: add (constants, broadcasts and the scalar slice of
+    # the 4x4 matrix are not per-scenario work)
     assert st["ops_per_kernel"] == [3, 1] and st["ops_per_scenario_step"] == 4
     # a: 4 + 8 in, 4 out; b: 4 in (the 4x4 matrix is not per scenario), 4 out; the copy: 8 read, 8 written
     assert st["bytes_per_scenario_step"] == (4 + 8 + 4) + (4 + 4) + 16 == 40
