@@ -22,6 +22,7 @@ FULL = {
     "rollout_f32": ["rollout", "--batch", "16384", "--steps", "2000", "--dtype", "float32"],
     "rollout_f64": ["rollout", "--batch", "16384", "--steps", "2000", "--dtype", "float64"],
     "rollout_f32_smooth": ["rollout", "--batch", "16384", "--steps", "2000", "--dtype", "float32", "--smooth"],
+    "rollout_f32_small": ["rollout", "--batch", "1024", "--steps", "2000", "--dtype", "float32", "--repeats", "9"],
     "rollout_nc3": ["rollout", "--batch", "16384", "--steps", "2000", "--dtype", "float32", "--n-constrained", "3"],
     "c_loop": ["c_loop", "--batch", "16384", "--steps", "2000", "--dtype", "float32"],
     "c_loop_f64": ["c_loop", "--batch", "16384", "--steps", "2000", "--dtype", "float64"],
@@ -43,6 +44,7 @@ QUICK = {
     "rollout_f32": ["rollout", "--batch", "64", "--steps", "50", "--repeats", "1"],
     "rollout_f64": ["rollout", "--batch", "64", "--steps", "50", "--repeats", "1", "--dtype", "float64"],
     "rollout_f32_smooth": ["rollout", "--batch", "64", "--steps", "50", "--repeats", "1", "--smooth"],
+    "rollout_f32_small": ["rollout", "--batch", "16", "--steps", "50", "--repeats", "1"],
     "rollout_nc3": ["rollout", "--batch", "64", "--steps", "50", "--repeats", "1", "--n-constrained", "3"],
     "c_loop": ["c_loop", "--batch", "64", "--steps", "50", "--repeats", "1"],
     "c_loop_f64": ["c_loop", "--batch", "64", "--steps", "50", "--repeats", "1", "--dtype", "float64"],
@@ -122,6 +124,18 @@ def targets(r: dict) -> list[tuple]:
     return out
 
 
+def _small_batch(r: dict, p: dict) -> str:
+    """The float32 rollout on a small batch, whose kernels' traffic per sample fits closer to a core's caches."""
+    sm, big = r.get("rollout_f32_small"), r["rollout_f32"]
+    if not sm:
+        return ""
+    per_dev = sm["batch"] // max(sm.get("devices", 1), 1)
+    return (f"With {per_dev} scenarios per device ({per_dev * p['bytes_per_scenario_step'] / 1024:,.0f} KB per sample; "
+            f"`{sm['command']}`) it ran at {sm['scenario_steps_per_s']:.3g} scenario-steps/s, "
+            f"{sm['scenario_steps_per_s'] / big['scenario_steps_per_s']:.2f}x the large batch's rate, "
+            f"{sm['scenario_steps_per_s'] / r['c_loop']['scenario_steps_per_s']:.2f}x the C loop's. ")
+
+
 def _why(r: dict, name: str) -> str:
     """What the run's own profile says about a missed target (numbers from ``r``), or ''."""
     pr, pr64, pg = r.get("profile"), r.get("profile_f64"), r.get("profile_gradient")
@@ -141,6 +155,7 @@ def _why(r: dict, name: str) -> str:
                 f"{p['bytes_per_scenario_step'] * rate / 1e9:.0f} GB/s at the measured rate, {moved_kb:,.0f} KB per sample "
                 f"on each device's {per_dev} scenarios"
                 + (f", against a core's {l2} KB L2 cache. " if l2 else ". ")
+                + (_small_batch(r, p) if not f64 else "")
                 + (f"The C loop reads and writes {cb} bytes per scenario-step, inside blocks of {c.get('block')} scenarios "
                    f"({c.get('block', 0) * cb // 2048} KB of loop state"
                    + (f", against a {c['l1d_kb']} KB L1 data cache" if c.get("l1d_kb") else "")
@@ -221,6 +236,8 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
           "| loop | scenario-steps/s | vs NumPy + piqp | vs vectorised C, same dtype | command |", "|---|---|---|---|---|"]
     npl = r["numpy_loop"]["steps_per_s"]
     rows = [("JAX rollout, float32, n_c 1", r["rollout_f32"]["scenario_steps_per_s"], "rollout_f32"),
+            *([(f"JAX rollout, float32, n_c 1, B {r['rollout_f32_small']['batch']}",
+                r["rollout_f32_small"]["scenario_steps_per_s"], "rollout_f32_small")] if "rollout_f32_small" in r else []),
             ("JAX rollout, float32, n_c 1, + smooth surrogates", r["rollout_f32_smooth"]["scenario_steps_per_s"], "rollout_f32_smooth"),
             ("JAX rollout, float64, n_c 1", r["rollout_f64"]["scenario_steps_per_s"], "rollout_f64"),
             ("JAX rollout, float32, n_c 3 (active-set QP)", r["rollout_nc3"]["scenario_steps_per_s"], "rollout_nc3"),
@@ -235,7 +252,7 @@ def write_page(r: dict, path: Path, plot: Path) -> None:
             (f"Monte Carlo, {r['montecarlo_all']['devices']} devices", r["montecarlo_all"]["scenario_steps_per_s"], "montecarlo_all"),
             (f"Monte Carlo, physics plant (10 ROS2 sub-steps per sample), {r['montecarlo_physics']['devices']} devices",
              r["montecarlo_physics"]["scenario_steps_per_s"], "montecarlo_physics")]
-    same = {"rollout_f32": c32, "rollout_f32_smooth": c32, "rollout_nc3": c32, "rollout_f64": c64, "c_loop": c32,
+    same = {"rollout_f32": c32, "rollout_f32_small": c32, "rollout_f32_smooth": c32, "rollout_nc3": c32, "rollout_f64": c64, "c_loop": c32,
             "c_loop_f64": c64}
     for name, v, key in rows:
         c = same.get(key)

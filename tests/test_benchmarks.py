@@ -213,7 +213,8 @@ def test_report_page_from_results(tmp_path):
 
     m = {"processor": "x", "machine": "x86_64", "cpu_count": 2, "backend": "cpu", "devices": 2, "python": "3", "jax": "0"}
     roll = lambda v, nc=1: {**m, "scenario_steps_per_s": v, "batch": 16384, "steps": 2000, "command": "c"}  # noqa: E731
-    r = {"rollout_f32": roll(2e8), "rollout_f64": roll(1e8), "rollout_f32_smooth": roll(1.5e8), "rollout_nc3": roll(4e7),
+    r = {"rollout_f32": roll(2e8), "rollout_f32_small": {**roll(3e8), "batch": 1024, "devices": 2, "command": "small"},
+         "rollout_f64": roll(1e8), "rollout_f32_smooth": roll(1.5e8), "rollout_nc3": roll(4e7),
          "c_loop": {**roll(4e8), "threads": 2, "vectorised": True, "vector_bytes": 64, "simd_cosh": ["_ZGVeN16v_coshf"],
                     "state_bytes_per_scenario_step": 164, "block": 256},
          "c_loop_f64": {**roll(2e8), "threads": 2, "vectorised": True, "vector_bytes": 64, "simd_cosh": ["_ZGVeN8v_cosh"]},
@@ -246,6 +247,9 @@ def test_report_page_from_results(tmp_path):
     # the rollout's miss in bytes: 656 B per scenario-step against the C loop's 164, i.e. 4.0x
     why = report._why(r, "rollout / vectorised C loop (B 16384, T 2000, n_c 1, float32 both)")
     assert "656 bytes" in why and "4.0x the C loop's bytes" in why and "131 GB/s" in why  # 656 x 2e8
+    # and on a small batch: 512 scenarios per device, 512 x 656 B = 328 KB per sample, 3e8 / 2e8 = 1.5x
+    assert "With 512 scenarios per device (328 KB per sample; `small`) it ran at 3e+08" in why and "1.50x" in why
+    assert "0.75x the C loop's" in why
     assert t["rollout / NumPy + piqp loop, per scenario-step"] == (1e4, True)
     assert t["rollout n_c 3 / rollout n_c 1"] == (0.2, False)
     assert t["Monte Carlo with the physics plant (scenario-steps/s)"] == (9e5, False)
