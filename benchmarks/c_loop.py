@@ -9,7 +9,7 @@ clip), the nominal plant in double (as the JAX rollout simulates it) and the con
 crossings, last sample outside the band, maximum, steady-state error and the window's
 max/min, max |u|). Written the way a performance engineer would for this CPU: structure
 of arrays over the whole batch (64-byte aligned), ``#pragma omp parallel for`` over
-L1-sized blocks of scenarios, in each block the time loop around an ``#pragma omp simd``
+blocks of 256 scenarios (21 KB of loop state in float32, 35 KB in float64), in each block the time loop around an ``#pragma omp simd``
 loop over the block's scenarios (branch-free selects, ``coshf``/``cosh`` from glibc's
 libmvec, which ``-ffast-math`` lets gcc call with whole vectors), compiled with
 ``gcc -O3 -march=native -mprefer-vector-width=512 -ffast-math -fopenmp``.
@@ -38,7 +38,7 @@ from pathlib import Path
 
 from ._common import emit, machine
 
-NB = 256  # scenarios per block: 256 x 82 bytes of loop state (float32; state_bytes / 2) stay in a 32 KB L1
+NB = 256  # scenarios per block: 256 x 84 bytes of loop state in float32 (21 KB), 140 in float64 (35 KB)
 
 SOURCE = r"""
 #include <math.h>
@@ -177,7 +177,7 @@ int main(int argc, char **argv) {
 """
 
 # The loop's arrays, as the per-scenario loop reads (r) and writes (w) them: its memory traffic per
-# scenario-step, all of it within one L1-sized block (the JAX rollout's kernels pass theirs
+# scenario-step, all of it within one block of NB scenarios (the JAX rollout's kernels pass theirs
 # through memory, benchmarks/loop_profile.py counts them).
 ARRAYS = {"double": {"x0": "rw", "x1": "rw", "x2": "rw"},
           "real": {"h0": "rw", "h1": "rw", "h2": "rw", "h3": "rw", "up": "rw", "r": "r", "yprev": "rw",

@@ -47,7 +47,7 @@ from ._common import emit
 
 
 _WHILE_BODY = re.compile(r"while\(.*?body=%?([\w.\-]+)")
-_NOT_WORK = re.compile(r"= \S+ (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
+_NOT_WORK = re.compile(r"= (?:\(.*?\)|\S+) (parameter|constant|broadcast|bitcast|get-tuple-element|tuple)\(")
 
 
 def _computations(hlo: str) -> dict:
@@ -60,10 +60,11 @@ def scan_body_stats(hlo: str) -> dict:
     bodies = [m.group(1) for m in _WHILE_BODY.finditer(hlo)]
     # the scan: the while body holding the most loops, at any depth, and among those the largest
     body = max(bodies, key=lambda b: (len(_nested(comps, b)), len(comps.get(b, ""))))
-    out = _body_stats(comps, body)
+    batch = batch_of(comps[body])
+    out = _body_stats(comps, body, batch)
     # loops inside the scanned body, at any depth (with n_constrained > 1 the QP's run-at-most-once
     # loop and the search inside it): work per pass, run only at the samples that need it
-    out["inner_loops"] = [{"depth": depth, **{k: v for k, v in _body_stats(comps, b).items() if k != "op_counts"}}
+    out["inner_loops"] = [{"depth": depth, **{k: v for k, v in _body_stats(comps, b, batch).items() if k != "op_counts"}}
                           for b, depth in _nested(comps, body)]
     return out
 
@@ -96,54 +97,98 @@ def _shape(t: str):
     return (m.group(1), [int(d) for d in m.group(2).split(",") if d]) if m else None
 
 
-def _per_scenario_bytes(t: str, batch: int) -> int:
-    """Bytes per scenario of an HLO array type: an array with the batch as a dimension counts its
-    element size times the dimensions after the batch (a ``(B, k)`` array k elements per
-    scenario; a ``(T, B)`` stack of per-sample values, which a kernel reads or writes one sample
-    of, one); scalars and the design's small matrices count 0."""
-    sh = _shape(t)
-    if not sh or batch not in sh[1]:
-        return 0
-    dims = sh[1]
-    rest = dims[dims.index(batch) + 1:]
-    n = 1
-    for d in rest:
-        n *= d
-    return _BYTES.get(sh[0], 0) * n
+def _types(t: str) -> list:
+    """The array types of an HLO result type: itself, or a tuple's elements."""
+    return re.findall(r"\w+\[[\d,]*\]", t) if t.startswith("(") else [t]
+
+
+def _bytes(t: str, batch: int, one_sample: bool = False) -> int:
+    """Bytes per scenario of an HLO array type (tuples summed): element size times the
+    elements per scenario (all of them over the batch; with ``one_sample`` those after the
+    batch dimension only, for a ``(T, B)`` stack that a kernel reads or writes one sample of);
+    0 for an array without the batch dimension (scalars, the design's small matrices)."""
+    total = 0
+    for x in _types(t):
+        sh = _shape(x)
+        if not sh or batch not in sh[1]:
+            continue
+        dims = sh[1]
+        n = 1
+        for d in (dims[dims.index(batch) + 1:] if one_sample else dims):
+            n *= d
+        total += _BYTES.get(sh[0], 0) * (n if one_sample else n // batch)
+    return total
 
 
 def _is_per_scenario(line: str, batch: int) -> bool:
     """Whether an instruction's result has the batch as a dimension: work done for every
     scenario, not once per kernel (a scalar slice of the design's gains)."""
-    m = re.search(r"= (\w+\[[\d,]*\])", line)
-    sh = _shape(m.group(1)) if m else None
-    return bool(sh) and batch in sh[1]
+    m = re.search(r"= (\(.*?\)|\w+\[[\d,]*\])", line)
+    return bool(m) and any((sh := _shape(x)) and batch in sh[1] for x in _types(m.group(1)))
 
 
-def _body_stats(comps: dict, body: str) -> dict:
+def _kernel_bytes(fused: str, result: str, operand_types: list, batch: int) -> int:
+    """Bytes per scenario a kernel reads and writes: its result (one sample of a stack it
+    updates in place with a dynamic-update-slice) and each operand (one sample of a stack it
+    reads only through dynamic-slice; nothing for the buffer a dynamic-update-slice updates in
+    place, which is the result's own memory)."""
+    lines = fused.splitlines()
+    root = next((x for x in lines if x.lstrip().startswith("ROOT ")), "")
+    dus_root = " dynamic-update-slice(" in root
+    params = {}
+    for x in lines:
+        m = re.match(r"\s*(%[\w.\-]+) = \S+ parameter\((\d+)\)", x)
+        if m:
+            params[int(m.group(2))] = m.group(1)
+    aliased = None
+    if dus_root:
+        first = re.search(r"dynamic-update-slice\((%[\w.\-]+)", root)
+        aliased = first.group(1) if first else None
+    moved = _bytes(result, batch, one_sample=dus_root)
+    for i, t in enumerate(operand_types):
+        name = params.get(i)
+        if name is not None and name == aliased:
+            continue
+        uses = [x for x in lines if name and re.search(re.escape(name) + r"\b(?![\w.\-])", x.split("=", 1)[-1])]
+        sliced = bool(uses) and all(re.search(r" dynamic-slice\(" + re.escape(name) + r"\b", x) for x in uses)
+        moved += _bytes(t, batch, one_sample=sliced)
+    return moved
+
+
+def batch_of(hlo_body: str) -> int:
+    """The batch of a loop body: its most common 1-D array length (0 for none)."""
+    c = Counter(int(b.group(1)) for b in re.finditer(r"= \w+\[(\d+)\]\{0\} ", hlo_body))
+    return c.most_common(1)[0][0] if c else 0
+
+
+def _body_stats(comps: dict, body: str, batch: int | None = None) -> dict:
     """Kernels, copies and elementwise work per pass of ``body``, and the bytes per scenario its
     kernels and copies read and write in memory (each kernel's operands and result: what
-    passes between kernels through the caches, where a C loop keeps it in registers)."""
+    passes between kernels through the caches, where a C loop keeps it in registers). Only
+    kernels and copies that touch the ``batch`` (default: :func:`batch_of` the body) count."""
     lines = comps[body].splitlines()
-    types = {d.group(1): d.group(2) for x in lines if (d := re.match(r"\s*(?:ROOT )?(%[\w.\-]+) = (\S+) ", x))}
-    batches = Counter(int(b.group(1)) for t in types.values() if (b := re.match(r"\w+\[(\d+)\]", t)))
-    batch = batches.most_common(1)[0][0] if batches else 0
+    if batch is None:
+        batch = batch_of(comps[body])
+    types = {d.group(1): d.group(2) for x in lines
+             if (d := re.match(r"\s*(?:ROOT )?(%[\w.\-]+) = (\(.*?\)|\S+) ", x))}
     fusions, copies, moved, ops, per_kernel = 0, 0, 0, Counter(), []
     for line in lines:
-        m = re.search(r"= (\S+) fusion\((.*?)\), kind=.*?calls=%?([\w.\-]+)", line)
-        c = re.search(r"= (\w+\[\d+\]\S*) copy\((%[\w.\-]+)\)", line)
-        if m and re.match(r"\w+\[\d+(,\d+)?\]", m.group(1)):
-            ins = [x for x in comps.get(m.group(3), "").splitlines()
+        m = re.search(r"= (\(.*?\)|\S+) fusion\((.*?)\), kind=.*?calls=%?([\w.\-]+)", line)
+        c = re.search(r"= (\w+\[[\d,]*\]\S*) copy\((%[\w.\-]+)\)", line)
+        if m:
+            operands = [types.get(o, "") for o in re.findall(r"%[\w.\-]+", m.group(2))]
+            if not batch or not any(_bytes(t, batch) for t in [m.group(1)] + operands):
+                continue  # not the scenarios' work (the design's, a counter's)
+            fused = comps.get(m.group(3), "")
+            ins = [x for x in fused.splitlines()
                    if "=" in x and not _NOT_WORK.search(x) and _is_per_scenario(x, batch)]
             fusions += 1
             per_kernel.append(len(ins))
             ops.update(o.group(1) for x in ins if (o := re.search(r"= \S+ ([a-z][\w\-]*)\(", x)))
-            operands = re.findall(r"%[\w.\-]+", m.group(2))
-            moved += _per_scenario_bytes(m.group(1), batch) + sum(_per_scenario_bytes(types.get(o, ""), batch)
-                                                                  for o in operands)
-        elif c:
+            moved += _kernel_bytes(fused, m.group(1), operands, batch)
+        elif c and batch and _bytes(c.group(1), batch):
             copies += 1
-            moved += 2 * _per_scenario_bytes(c.group(1), batch)
+            moved += 2 * _bytes(c.group(1), batch)
     return {"kernels_per_sample": fusions, "copies_per_sample": copies, "ops_per_scenario_step": sum(per_kernel),
             "bytes_per_scenario_step": moved, "ops_per_kernel": per_kernel, "op_counts": dict(ops.most_common())}
 
@@ -180,8 +225,8 @@ def main(argv=None) -> int:
                    **_gradient(args)}
             return emit(out, args.json, f"gradient / objective per scenario-step: {out['ops_ratio']:.2f}x the "
                         f"elementwise ops ({out['gradient']['ops_per_scenario_step']:.0f} / "
-                        f"{out['objective']['ops_per_scenario_step']}), {out['kernels_ratio']:.2f}x the kernels "
-                        f"({out['gradient']['kernels_per_sample']:.1f} / {out['objective']['kernels_per_sample']}), "
+                        f"{out['objective']['ops_per_scenario_step']:.0f}), {out['kernels_ratio']:.2f}x the kernels "
+                        f"({out['gradient']['kernels_per_sample']:.1f} / {out['objective']['kernels_per_sample']:.1f}), "
                         f"{out['bytes_ratio']:.2f}x the bytes moved")
         if args.population:
             stats = _population(cfg, args.population, Path(tmp))
@@ -220,41 +265,50 @@ def _gradient(args) -> dict:
     theta, data = prob.theta0(), prob.data()
     loss = jax.jit(lambda t, d: prob.loss(t, d)[0])
     grad = jax.jit(lambda t, d: value_and_grad(lambda x: prob.loss(x, d), "reverse")(t))
-    block = max(prob.remat, 1)
 
     def loops(fn):
+        """Every while loop of ``fn``'s optimised program with its passes per sample: its trip
+        count times those of the loops it runs inside, over the steps (a checkpointed block's
+        inner loop once per sample, the scan over blocks once per block)."""
         hlo = fn.lower(theta, data).compile().as_text()
         comps = _computations(hlo)
-        out = []
-        for b in dict.fromkeys(_WHILE_BODY.findall(hlo)):
-            st = _body_stats(comps, b)
-            trip = re.search(r"body=%?" + re.escape(b) + r",.*?known_trip_count\":\{\"n\":\"(\d+)", hlo)
-            out.append({**st, "trip_count": int(trip.group(1)) if trip else None})
-        return out
+        bodies = list(dict.fromkeys(_WHILE_BODY.findall(hlo)))
+        parent = {c: b for b in bodies for c in _WHILE_BODY.findall(comps.get(b, ""))}
+        trips = {}
+        for b in bodies:
+            t = re.search(r"body=%?" + re.escape(b) + r",.*?known_trip_count\":\{\"n\":\"(\d+)", hlo)
+            trips[b] = int(t.group(1)) if t else None
 
-    # the objective: its scan (the loop run once per sample, the one with the most work)
-    lo = max(loops(loss), key=lambda x: x["ops_per_scenario_step"])
-    # the gradient: every loop that runs per sample (trip count steps or a block's length) or per
-    # block (trip count steps / block), the latter spread over the block's samples
-    per_sample, parts = {"kernels_per_sample": 0.0, "ops_per_scenario_step": 0.0, "bytes_per_scenario_step": 0.0}, []
-    for x in loops(grad):
-        n = x["trip_count"]
-        if n == args.steps or (block > 1 and n == block):
-            w = 1.0
-        elif block > 1 and n == args.steps // block:
-            w = 1.0 / block
-        else:
-            continue  # the small design loops (Laguerre recursions, the observer's pole placement)
-        parts.append({k: x[k] for k in ("trip_count", "kernels_per_sample", "ops_per_scenario_step",
-                                        "bytes_per_scenario_step")} | {"weight": w})
-        for k in per_sample:
-            per_sample[k] += w * x[k]
-    strip = lambda x: {k: v for k, v in x.items() if k in per_sample}  # noqa: E731
+        def passes(b):
+            n = trips[b]
+            return None if n is None else n * (passes(parent[b]) if b in parent else 1)
+
+        return comps, [(b, passes(b)) for b in bodies]
+
+    # the batch: the objective's scan body (the loop with the most per-scenario arrays)
+    comps_l, loops_l = loops(loss)
+    batch = max((batch_of(comps_l[b]) for b, _ in loops_l), default=0)
+    per_sample = {"kernels_per_sample": 0.0, "ops_per_scenario_step": 0.0, "bytes_per_scenario_step": 0.0}
+
+    def tally(comps, found):
+        total, parts = dict(per_sample), []
+        for b, n in found:
+            st = _body_stats(comps, b, batch)
+            if n is None or not st["kernels_per_sample"] and not st["copies_per_sample"]:
+                continue   # no per-scenario work (the design's Laguerre recursions, the observer's poles)
+            w = n / args.steps
+            parts.append({k: st[k] for k in per_sample} | {"passes_per_sample": w})
+            for k in per_sample:
+                total[k] += w * st[k]
+        return total, parts
+
+    lo, _ = tally(comps_l, loops_l)
+    gr, parts = tally(*loops(grad))
+    ratio = lambda k: gr[k] / lo[k] if lo[k] else float("nan")  # noqa: E731
     return {"scenarios": prob.batch.size, "steps": args.steps, "checkpoint_every": prob.remat,
-            "dtype": cfg.tuning.dtype, "objective": strip(lo), "gradient": per_sample, "gradient_loops": parts,
-            "ops_ratio": per_sample["ops_per_scenario_step"] / lo["ops_per_scenario_step"],
-            "kernels_ratio": per_sample["kernels_per_sample"] / lo["kernels_per_sample"],
-            "bytes_ratio": per_sample["bytes_per_scenario_step"] / max(lo["bytes_per_scenario_step"], 1)}
+            "dtype": cfg.tuning.dtype, "batch": batch, "objective": lo, "gradient": gr, "gradient_loops": parts,
+            "ops_ratio": ratio("ops_per_scenario_step"), "kernels_ratio": ratio("kernels_per_sample"),
+            "bytes_ratio": ratio("bytes_per_scenario_step")}
 
 
 def _population(cfg, P: int, tmp: Path) -> dict:
@@ -274,7 +328,10 @@ def _population(cfg, P: int, tmp: Path) -> dict:
     files = sorted(tmp.glob("*jit_local*after_optimizations.txt"), key=lambda p: p.stat().st_size)
     if not files:
         raise SystemExit("loop_profile: XLA wrote no optimised HLO of the population evaluator")
-    return innermost_body_stats(files[-1].read_text())
+    out = innermost_body_stats(files[-1].read_text())
+    # (P, B) arrays count P elements per scenario: the bytes per candidate-scenario, as the ops
+    out["bytes_per_scenario_step"] = out["bytes_per_scenario_step"] / P
+    return out
 
 
 if __name__ == "__main__":

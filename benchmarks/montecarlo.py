@@ -37,9 +37,11 @@ def main(argv=None) -> int:
     ap.add_argument("--warm", type=int, default=1, choices=[0, 1], help="also time a second, warm call (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.cores is not None:
-        import os
+    import os
 
+    if args.cores is not None:
+        if not hasattr(os, "sched_setaffinity"):
+            ap.error("--cores needs Linux (os.sched_setaffinity)")
         cores = sorted(os.sched_getaffinity(0))
         if not 1 <= args.cores <= len(cores):
             ap.error(f"--cores must be between 1 and the {len(cores)} cores this process may use")
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
         "scenarios_per_s": args.n / wall,
         "scenario_steps_per_s": args.n * args.steps / wall,
         "failure_rate": s["failure_rate"],
-        "cores": len(__import__("os").sched_getaffinity(0)),
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         **({"warm_s": warm, "warm_scenario_steps_per_s": args.n * args.steps / warm} if warm else {}),
         **machine(),
     }

@@ -38,6 +38,7 @@ FULL = {
     "tuning": ["tuning", "--end-to-end"],
     "profile": ["loop_profile"],
     "profile_f64": ["loop_profile", "--dtype", "float64"],
+    "profile_nc3": ["loop_profile", "--n-constrained", "3"],
     "profile_gradient": ["loop_profile", "--gradient", "--scenarios", "4096", "--steps", "2000"],
 }
 QUICK = {
@@ -60,6 +61,7 @@ QUICK = {
     "tuning": ["tuning", "--steps", "40", "--repeats", "1", "--restarts", "2"],
     "profile": ["loop_profile", "--batch", "16", "--steps", "10"],
     "profile_f64": ["loop_profile", "--batch", "16", "--steps", "10", "--dtype", "float64"],
+    "profile_nc3": ["loop_profile", "--batch", "16", "--steps", "10", "--n-constrained", "3"],
     "profile_gradient": ["loop_profile", "--gradient", "--scenarios", "12", "--steps", "40"],
 }
 
@@ -94,7 +96,9 @@ def targets(r: dict) -> list[tuple]:
     mc = mall["scenario_steps_per_s"] / m1["scenario_steps_per_s"]
     out = [
         (f"rollout / vectorised C loop ({size}, n_c 1, float32 both)", roll / c, ">= 0.5", roll / c >= 0.5,
-         "`c_loop` float32: the same loop in C, vectorised (gcc's report), both cores"),
+         "`c_loop` float32: the same loop in C, " + ("vectorised (gcc's report)" if r["c_loop"].get("vectorised")
+                                                      else "NOT vectorised (gcc's report)")
+         + f", {r['c_loop'].get('threads', '?')} threads"),
         (f"rollout / vectorised C loop ({size}, n_c 1, float64 both)", roll64 / c64, ">= 0.5", roll64 / c64 >= 0.5,
          "`c_loop_f64`: the same C loop with the controller in double"),
         ("rollout / NumPy + piqp loop, per scenario-step", roll / npl, ">= 10000", roll / npl >= 1e4,
@@ -138,8 +142,9 @@ def _small_batch(r: dict, p: dict) -> str:
 
 def _why(r: dict, name: str) -> str:
     """What the run's own profile says about a missed target (numbers from ``r``), or ''."""
-    pr, pr64, pg = r.get("profile"), r.get("profile_f64"), r.get("profile_gradient")
-    if name.startswith("rollout / vectorised C loop") and pr:
+    pr, pr64, pg, pn = r.get("profile"), r.get("profile_f64"), r.get("profile_gradient"), r.get("profile_nc3")
+    cpu = r["rollout_f32"].get("backend", "cpu") == "cpu"
+    if name.startswith("rollout / vectorised C loop") and cpu:
         f64 = "float64" in name
         p, c, roll = (pr64, r["c_loop_f64"], r["rollout_f64"]) if f64 else (pr, r["c_loop"], r["rollout_f32"])
         if not p:
@@ -150,56 +155,70 @@ def _why(r: dict, name: str) -> str:
         l2 = roll.get("l2_kb")
         moved_kb = per_dev * p["bytes_per_scenario_step"] / 1024
         return (f"Per sample the rollout's scanned body runs {p['kernels_per_sample']} kernels with "
-                f"{p['ops_per_scenario_step']} elementwise operations per scenario between them, and the kernels read and "
-                f"write {p['bytes_per_scenario_step']} bytes per scenario in memory (`{p['command']}`): "
-                f"{p['bytes_per_scenario_step'] * rate / 1e9:.0f} GB/s at the measured rate, {moved_kb:,.0f} KB per sample "
-                f"on each device's {per_dev} scenarios"
-                + (f", against a core's {l2} KB L2 cache. " if l2 else ". ")
+                f"{p['ops_per_scenario_step']} elementwise instructions per scenario between them, and the kernels read "
+                f"and write {p['bytes_per_scenario_step']} bytes per scenario in memory (`{p['command']}`; the counts do "
+                f"not depend on the batch): {p['bytes_per_scenario_step'] * rate / 1e9:.0f} GB/s in all at the measured "
+                f"rate, {moved_kb:,.0f} KB per sample on each device's {per_dev} scenarios"
+                + (f", against {l2} KB of L2 cache on core 0. " if l2 else ". ")
                 + (_small_batch(r, p) if not f64 else "")
-                + (f"The C loop reads and writes {cb} bytes per scenario-step, inside blocks of {c.get('block')} scenarios "
+                + (f"The C loop reads and writes {cb} bytes per scenario-step, in blocks of {c.get('block')} scenarios "
                    f"({c.get('block', 0) * cb // 2048} KB of loop state"
                    + (f", against a {c['l1d_kb']} KB L1 data cache" if c.get("l1d_kb") else "")
-                   + "), and keeps every intermediate in vector registers. " if cb else "")
+                   + "), one loop over the scenarios in which each operation's result goes straight to the next. "
+                   if cb else "")
                 + "XLA's CPU backend does not fuse the scanned body into one loop over the scenarios: a value used "
                 "by several kernels is either recomputed in each or passed through memory "
-                "(`ngmpc_jax._soa.computed_once` chooses memory for the law), so the rollout moves "
-                + (f"{p['bytes_per_scenario_step'] / cb:.1f}x the C loop's bytes." if cb else "more bytes than the C loop."))
+                "(`ngmpc_jax._soa.computed_once` chooses memory for the law)"
+                + (f", so the rollout moves {p['bytes_per_scenario_step'] / cb:.1f}x the C loop's bytes." if cb else "."))
     if name.startswith("reverse-mode gradient") and pg:
         o, gr = pg["objective"], pg["gradient"]
-        return (f"The gradient's loops (`{pg['command']}`) run {gr['ops_per_scenario_step']:.0f} elementwise operations per "
-                f"scenario-step against the objective's {o['ops_per_scenario_step']}: **{pg['ops_ratio']:.2f}x the arithmetic** "
-                f"(the forward scan that stores a carry every {pg['checkpoint_every']} samples, the block recomputed with its "
-                f"residuals, the transposed block), in {pg['kernels_ratio']:.2f}x the kernels ({gr['kernels_per_sample']:.0f} "
-                f"against {o['kernels_per_sample']}: each stored residual is a kernel of its own) and {pg['bytes_ratio']:.2f}x "
-                "the bytes. The timed ratio falls between the arithmetic's and the kernels'. Without checkpointing the "
-                "recomputation goes (one forward less) but peak memory passed 2 GB at this size (2.8 GB), and blocks of "
-                "20 and 40 samples measured no better (performance-history.md, 2026-12-24).")
+        timed = r["gradient"]["reverse_over_loss"]
+        lo_, hi_ = sorted((pg["ops_ratio"], pg["kernels_ratio"]))
+        where = ("between the two" if lo_ <= timed <= hi_ else "below both" if timed < lo_ else "above both")
+        ck = pg["checkpoint_every"]
+        return (f"The gradient's loops (`{pg['command']}`) run {gr['ops_per_scenario_step']:.0f} elementwise instructions "
+                f"per scenario-step against the objective's {o['ops_per_scenario_step']:.0f}, **{pg['ops_ratio']:.2f}x**, in "
+                f"{gr['kernels_per_sample']:.0f} kernels against {o['kernels_per_sample']:.0f}, **{pg['kernels_ratio']:.2f}x**, "
+                f"moving {pg['bytes_ratio']:.2f}x the bytes"
+                + (f" (the forward scan that stores a carry every {ck} samples, each block recomputed with its residuals "
+                   "stored, one kernel each, and the transposed block)" if ck else "")
+                + f". The timed ratio, {timed:.2f}x, is {where}."
+                + (" Without checkpointing one forward pass goes, but on 2026-12-24 peak memory passed 2 GB at 4096 "
+                   "scenarios x 2000 samples (2.8 GB), and blocks of 20 and 40 samples measured no better "
+                   "(performance-history.md)." if ck else ""))
     if name.startswith("Monte Carlo,") and "devices / 1 device" in name:
-        one, core = r["montecarlo_1"], r.get("montecarlo_1_core")
-        nd = r["montecarlo_all"]["devices"]
+        one, core, alln = r["montecarlo_1"], r.get("montecarlo_1_core"), r["montecarlo_all"]
+        nd = alln["devices"]
         key = "warm_scenario_steps_per_s" if "warm" in name else "scenario_steps_per_s"
-        if not core or key not in core or key not in one:
+        if (not cpu or nd < 2 or not core or core.get("cores") != 1 or key not in core or key not in one
+                or one.get("cores", 0) < 2):
             return ""
         ceiling = nd * core[key] / one[key]
-        return (f"One device already runs on every core: XLA's CPU runtime starts each kernel whose inputs are ready "
-                f"on the process's thread pool, and the scanned body has independent kernels (the plant's, the "
-                f"observer's, the metrics'). One device pinned to one core (`{core['command']}`) ran "
-                f"{core[key]:.3g} scenario-steps/s against {one[key]:.3g} on all {one.get('cores', nd)} cores, so {nd} devices, "
-                f"at best {nd} x the one-core rate, can reach **{ceiling:.2f}x** one device on this machine. Where each "
-                "device has cores of its own (several GPUs, several hosts) that ceiling does not apply.")
+        return (f"One device ran {one[key]:.3g} scenario-steps/s on all {one['cores']} cores and {core[key]:.3g} pinned to "
+                f"one (`{core['command']}`): it already takes {one[key] / core[key]:.2f}x a core's rate from the others "
+                "(XLA's CPU runtime runs a program's independent kernels, the plant's, the observer's and the metrics', "
+                f"on the process's thread pool). {nd} devices, at best {nd} x the one-core rate, can reach "
+                f"**{ceiling:.2f}x** one device on this machine; where each device has cores of its own (several GPUs, "
+                "several hosts) that ceiling does not apply.")
     if name.startswith("rollout / NumPy"):
-        return ("The NumPy loop spends most of its time inside `qpsolvers.solve_qp` (problem set-up and a piqp call for a "
-                "3-variable QP).")
-    if name.startswith("rollout n_c 3"):
-        return ("n_c 3 enumerates the QP's 27 active sets in branch-free arithmetic at every sample (`ngmpc_jax.qp_enum`) "
-                "and runs the active-set search only where no set passes; `python -m benchmarks.loop_profile "
-                "--n-constrained 3` counts the work per sample.")
+        f = r["numpy_loop"].get("qp_fraction")
+        return (f"The NumPy loop spends {100 * f:.0f} % of its time in `qpsolvers.solve_qp` (problem set-up and a piqp "
+                "call for a 3-variable QP)." if f is not None else "")
+    if name.startswith("rollout n_c 3") and pn and pr:
+        loops = "; ".join(f"{x['kernels_per_sample']} kernels and {x['ops_per_scenario_step']} instructions a pass at "
+                          f"depth {x['depth']}" for x in pn.get("inner_loops", []))
+        return (f"At every sample n_c 3 runs {pn['kernels_per_sample']} kernels and {pn['ops_per_scenario_step']} "
+                f"instructions per scenario against n_c 1's {pr['kernels_per_sample']} and {pr['ops_per_scenario_step']} "
+                f"(`{pn['command']}`: the enumeration of the QP's 27 active sets), plus, at the samples where some "
+                f"scenario needs them, the loops inside ({loops}).")
     if name.startswith("gradient peak memory"):
         return "Reverse mode stores one loop state per checkpointed block; lower `tuning.checkpoint_every` to trade time for memory."
     if name.startswith("real-time step p99, Python"):
-        return "The tail is the samples where piqp runs (and the exact polish after it) plus Python's own jitter."
+        rt = r["realtime"]
+        return (f"p50 {rt['p50_us']:.0f} us; the tail is the {100 * rt['qp_fraction']:.1f} % of samples where piqp runs "
+                "(and the exact polish after it), plus Python's own jitter.")
     if name.startswith("real-time step p99, generated C"):
-        return "The tail is the samples where the active-set QP iterates."
+        return "The tail is the samples where the active-set QP iterates (the per-case p50 and p99 are below)."
     return ""
 
 

@@ -261,7 +261,20 @@ def test_report_page_from_results(tmp_path):
     assert "| rollout / vectorised C loop (B 16384, T 2000, n_c 1, float32 both) | 0.5 | >= 0.5 | yes | `c_loop`" in text
     assert "| rollout / vectorised C loop (B 16384, T 2000, n_c 1, float64 both) | 0.5 | >= 0.5 | yes | `c_loop_f64`" in text
     # a missed target says why, with this run's numbers; a met one is not listed
-    assert "- **Monte Carlo, 2 devices / 1 device, warm**: 1.25, wanted >= 1.8. One device already runs" in text
+    assert ("- **Monte Carlo, 2 devices / 1 device, warm**: 1.25, wanted >= 1.8. One device ran 4e+07 scenario-steps/s "
+            "on all 2 cores and 2.5e+07 pinned to one (`c1`): it already takes 1.60x a core's rate") in text
+    # a one-core result that was not pinned says nothing it cannot back
+    unpinned = {**r, "montecarlo_1_core": {**r["montecarlo_1_core"], "cores": 2}}
+    assert report._why(unpinned, "Monte Carlo, 2 devices / 1 device, warm") == ""
+    # the gradient's text compares the timed ratio with the profile's, whatever they are
+    g = {"command": "g", "objective": {"ops_per_scenario_step": 446.0, "kernels_per_sample": 28.0},
+         "gradient": {"ops_per_scenario_step": 1863.0, "kernels_per_sample": 165.1}, "ops_ratio": 4.18,
+         "kernels_ratio": 5.90, "bytes_ratio": 5.14, "checkpoint_every": 10}
+    for timed, where in ((4.5, "between the two"), (4.1, "below both"), (6.2, "above both")):
+        rr = {**r, "profile_gradient": g, "gradient": {**r["gradient"], "reverse_over_loss": timed}}
+        assert f"The timed ratio, {timed:.2f}x, is {where}." in report._why(rr, "reverse-mode gradient / objective")
+    rr = {**r, "profile_gradient": {**g, "checkpoint_every": 0}}
+    assert "every 0 samples" not in report._why(rr, "reverse-mode gradient / objective")
     assert "- **rollout / vectorised C loop" not in text
     # each ratio says its yardstick: float64 rollout against the float64 C loop
     assert "| JAX rollout, float64, n_c 1 | 1e+08 | 5,000x | 0.50x |" in text
@@ -339,15 +352,73 @@ def test_loop_profile_counts_the_bytes_of_a_known_body():
     # a: 4 + 8 in, 4 out; b: 4 in (the 4x4 matrix is not per scenario), 4 out; the copy: 8 read, 8 written
     assert st["bytes_per_scenario_step"] == (4 + 8 + 4) + (4 + 4) + 16 == 40
 
+    # A reverse pass's body: a residual stored into a (10, B) stack in place, another read from a stack
+    # one sample at a time, a two-output kernel, a (10, B) copy, and the design's own kernel.
+    hlo = """
+%store (s0: f64[10,1032], s1: s64[], s2: f64[1032]) -> f64[10,1032] {
+  %s0 = f64[10,1032]{1,0} parameter(0)
+  %s1 = s64[] parameter(1)
+  %s2 = f64[1032]{0} parameter(2)
+  %n = f64[1032]{0} negate(%s2)
+  %bc = f64[1,1032]{1,0} bitcast(%n)
+  %z = s64[] constant(0)
+  ROOT %u = f64[10,1032]{1,0} dynamic-update-slice(%s0, %bc, %s1, %z)
+}
+%load (l0: f64[10,1032], l1: s64[], l2: f32[1032]) -> f32[1032] {
+  %l0 = f64[10,1032]{1,0} parameter(0)
+  %l1 = s64[] parameter(1)
+  %z = s64[] constant(0)
+  %ds = f64[1,1032]{1,0} dynamic-slice(%l0, %l1, %z), dynamic_slice_sizes={1,1032}
+  %bc = f64[1032]{0} bitcast(%ds)
+  %cv = f32[1032]{0} convert(%bc)
+  %l2 = f32[1032]{0} parameter(2)
+  ROOT %m = f32[1032]{0} multiply(%cv, %l2)
+}
+%two (t0: f32[1032]) -> (f32[1032], pred[1032]) {
+  %t0 = f32[1032]{0} parameter(0)
+  %a = f32[1032]{0} abs(%t0)
+  %k = f32[] constant(1)
+  %kb = f32[1032]{0} broadcast(%k), dimensions={}
+  %c = pred[1032]{0} compare(%a, %kb), direction=GT
+  ROOT %t = (f32[1032]{0}, pred[1032]{0}) tuple(%a, %c)
+}
+%design (d0: f64[4,4]) -> f64[4,4] {
+  %d0 = f64[4,4]{1,0} parameter(0)
+  ROOT %dd = f64[4,4]{1,0} add(%d0, %d0)
+}
+%rev (arg: (s64[], f64[10,1032], f64[1032], f32[1032], f64[4,4])) -> (s64[], f64[10,1032], f64[1032], f32[1032], f64[4,4]) {
+  %arg = (s64[], f64[10,1032]{1,0}, f64[1032]{0}, f32[1032]{0}, f64[4,4]{1,0}) parameter(0)
+  %i = s64[] get-tuple-element(%arg), index=0
+  %buf = f64[10,1032]{1,0} get-tuple-element(%arg), index=1
+  %x = f64[1032]{0} get-tuple-element(%arg), index=2
+  %y = f32[1032]{0} get-tuple-element(%arg), index=3
+  %w = f64[4,4]{1,0} get-tuple-element(%arg), index=4
+  %st = f64[10,1032]{1,0} fusion(%buf, %i, %x), kind=kLoop, calls=%store
+  %ld = f32[1032]{0} fusion(%buf, %i, %y), kind=kLoop, calls=%load
+  %tw = (f32[1032]{0}, pred[1032]{0}) fusion(%ld), kind=kLoop, calls=%two
+  %cp = f64[10,1032]{1,0} copy(%st)
+  %dz = f64[4,4]{1,0} fusion(%w), kind=kLoop, calls=%design
+  ROOT %r = (s64[], f64[10,1032]{1,0}, f64[1032]{0}, f32[1032]{0}, f64[4,4]{1,0}) tuple(%i, %cp, %x, %ld, %dz)
+}
+"""
+    st = loop_profile._body_stats(loop_profile._computations(hlo), "rev", 1032)
+    # three kernels touch the scenarios (the design's does not); store: negate and the sample's store;
+    # load: the sample's load, convert, multiply; two: abs, compare (its tuple is not work)
+    assert st["kernels_per_sample"] == 3 and st["ops_per_kernel"] == [2, 3, 2] and st["copies_per_sample"] == 1
+    # store: x read (8), one sample written (8), its stack not read (updated in place);
+    # load: one sample of the stack read (8), y read (4), 4 written; two: 4 read, 4 + 1 written;
+    # the (10, B) copy: 80 read, 80 written
+    assert st["bytes_per_scenario_step"] == (8 + 8) + (8 + 4 + 4) + (4 + 5) + 160 == 201
+
 
 def test_loop_profile_of_the_gradient():
     out = bench("loop_profile", "--gradient", "--scenarios", 12, "--steps", 40)
     o, g = out["objective"], out["gradient"]
     assert out["checkpoint_every"] == 10 and out["steps"] == 40
-    # the forward scan of blocks (trip count 4, spread over each block's 10 samples) and the loops of 10
-    assert {x["trip_count"] for x in out["gradient_loops"]} == {4, 10}
-    assert all(x["weight"] == (0.1 if x["trip_count"] == 4 else 1.0) for x in out["gradient_loops"])
-    total = sum(x["weight"] * x["ops_per_scenario_step"] for x in out["gradient_loops"])
+    # the scans over the 4 blocks (once per block: 0.1 per sample) and the loops of 10 inside them (once
+    # per sample); the design's loops (Laguerre recursions of N 4, the horizon's 20) hold no scenario
+    assert sorted({x["passes_per_sample"] for x in out["gradient_loops"]}) == [0.1, 1.0]
+    total = sum(x["passes_per_sample"] * x["ops_per_scenario_step"] for x in out["gradient_loops"])
     assert g["ops_per_scenario_step"] == pytest.approx(total)
     assert out["ops_ratio"] == pytest.approx(g["ops_per_scenario_step"] / o["ops_per_scenario_step"])
     # reverse mode runs the forward body at least twice (the stored blocks, then recomputed) and a transpose
