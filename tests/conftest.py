@@ -83,6 +83,20 @@ SLOW_CASES = {
 }
 
 
+# Slow checks that run alone (``-m "slow and serial"``, one process, after the rest of the slow pass,
+# which runs on two workers): they start several processes of their own, hold a real-time deadline
+# or time a signal, so a second worker beside them would slow or fail them rather than finish sooner.
+# A prefix names a whole module's slow tests or every case of one test.
+SERIAL_PREFIXES = (
+    "tests/test_run_loop.py::test_run_loop_holds_10_ms_for_60_s",   # 10 ms deadlines for 60 s
+    "tests/test_distributed.py::",                                   # 2 and 3 processes, killed ones
+    "tests/test_hostile_cli.py::test_signal",                        # signals at a moment of the run
+    "tests/test_hostile_cli.py::test_sigint",
+    "tests/test_hostile_cli.py::test_inherited_ignored_sigint",
+    "tests/test_bounds.py::test_script_sigterm",
+)
+
+
 # Modules whose module-scoped fixtures are expensive (an exported bundle, a C build, a calibration
 # log): xdist (--dist loadgroup) gives each of them whole to one worker, so that the fixture is
 # built once, not on both; every other test goes to whichever worker is free.
@@ -97,12 +111,18 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
         if item.path.name in GROUPED_MODULES:
             item.add_marker(pytest.mark.xdist_group(item.path.stem))
+        if item.nodeid.startswith(SERIAL_PREFIXES) and item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.serial)
     # An entry that names no test (a renamed test or parameter) would quietly move that test back
     # into the default suite: refuse it when the whole of tests/ is collected.
     whole = config.args in ([], ["tests"], ["tests/"]) and not config.getoption("keyword")
     missing = SLOW_CASES - {item.nodeid for item in items}
     if whole and missing:
         raise pytest.UsageError(f"conftest.SLOW_CASES names no collected test: {sorted(missing)}")
+    unused = [x for x in SERIAL_PREFIXES if not any(i.nodeid.startswith(x) and i.get_closest_marker("slow")
+                                                    for i in items)]
+    if whole and unused:
+        raise pytest.UsageError(f"conftest.SERIAL_PREFIXES names no collected slow test: {unused}")
 
 
 @pytest.fixture(autouse=True, scope="module")
