@@ -129,15 +129,32 @@ def targets(r: dict) -> list[tuple]:
 
 
 def _small_batch(r: dict, p: dict) -> str:
-    """The float32 rollout on a small batch, whose kernels' traffic per sample fits closer to a core's caches."""
-    sm, big = r.get("rollout_f32_small"), r["rollout_f32"]
+    """The float32 rollout's time per sample on a small and a large batch: a fixed cost per
+    sample (the kernels' launches) and a cost per scenario, set against the C loop's."""
+    sm, big, c = r.get("rollout_f32_small"), r["rollout_f32"], r["c_loop"]
     if not sm:
         return ""
-    per_dev = sm["batch"] // max(sm.get("devices", 1), 1)
-    return (f"With {per_dev} scenarios per device ({per_dev * p['bytes_per_scenario_step'] / 1024:,.0f} KB per sample; "
-            f"`{sm['command']}`) it ran at {sm['scenario_steps_per_s']:.3g} scenario-steps/s, "
-            f"{sm['scenario_steps_per_s'] / big['scenario_steps_per_s']:.2f}x the large batch's rate, "
-            f"{sm['scenario_steps_per_s'] / r['c_loop']['scenario_steps_per_s']:.2f}x the C loop's. ")
+    pts = []
+    for x in (sm, big):
+        nd = max(x.get("devices", 1), 1)
+        per_dev = x["batch"] // nd
+        pts.append((per_dev, per_dev / (x["scenario_steps_per_s"] / nd)))   # (scenarios, seconds per sample)
+    (b1, t1), (b2, t2) = pts
+    out = (f"With {b1} scenarios per device ({b1 * p['bytes_per_scenario_step'] / 1024:,.0f} KB per sample; "
+           f"`{sm['command']}`) it ran at {sm['scenario_steps_per_s']:.3g} scenario-steps/s, "
+           f"{sm['scenario_steps_per_s'] / big['scenario_steps_per_s']:.2f}x the large batch's rate: ")
+    if b2 == b1 or t2 <= t1:
+        return out + "the two batches do not separate a fixed cost from a cost per scenario. "
+    per_scen = (t2 - t1) / (b2 - b1)
+    fixed = t1 - per_scen * b1
+    c_per = c.get("threads", 1) / c["scenario_steps_per_s"]
+    if fixed <= 0:
+        return (out + f"no fixed cost per sample shows; a scenario costs {t1 / b1 * 1e9:.1f} ns a sample on the small "
+                f"batch and {t2 / b2 * 1e9:.1f} ns on the large, against the C loop's {c_per * 1e9:.1f} ns on one thread. ")
+    return (out + f"a sample costs {fixed * 1e6:.1f} us on a device whatever its batch "
+            f"({fixed * 1e6 / max(p['kernels_per_sample'], 1):.2f} us a kernel; "
+            f"{100 * fixed / t2:.0f} % of the large batch's sample) and {per_scen * 1e9:.1f} ns per scenario, "
+            f"**{per_scen / c_per:.1f}x** the C loop's {c_per * 1e9:.1f} ns per scenario on one thread. ")
 
 
 def _why(r: dict, name: str) -> str:

@@ -59,7 +59,7 @@ def computed_once(*xs) -> tuple:
     so the numbers do not change in compiled code (eager XLA flushes subnormals, with or without
     it); it also stops XLA's algebraic rewrites across it (``x / 3 * 3`` is not folded to
     ``x``); gradients pass through unchanged (``d(x / 1) = dx``).
-    Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance.md).
+    Measured in :func:`ngmpc_jax.controller.controller_step` (docs/performance-history.md, 2026-12-22 and 2026-12-24).
 
     The ``one`` is made from ``x``'s own bits, so it has ``x``'s shape under any ``vmap``. Made
     from another array with fewer batch axes (it was the reference, until 2026-12-24), XLA

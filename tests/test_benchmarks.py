@@ -213,7 +213,7 @@ def test_report_page_from_results(tmp_path):
 
     m = {"processor": "x", "machine": "x86_64", "cpu_count": 2, "backend": "cpu", "devices": 2, "python": "3", "jax": "0"}
     roll = lambda v, nc=1: {**m, "scenario_steps_per_s": v, "batch": 16384, "steps": 2000, "command": "c"}  # noqa: E731
-    r = {"rollout_f32": roll(2e8), "rollout_f32_small": {**roll(3e8), "batch": 1024, "devices": 2, "command": "small"},
+    r = {"rollout_f32": roll(2e8), "rollout_f32_small": {**roll(5e7), "batch": 1024, "devices": 2, "command": "small"},
          "rollout_f64": roll(1e8), "rollout_f32_smooth": roll(1.5e8), "rollout_nc3": roll(4e7),
          "c_loop": {**roll(4e8), "threads": 2, "vectorised": True, "vector_bytes": 64, "simd_cosh": ["_ZGVeN16v_coshf"],
                     "state_bytes_per_scenario_step": 164, "block": 256},
@@ -247,9 +247,13 @@ def test_report_page_from_results(tmp_path):
     # the rollout's miss in bytes: 656 B per scenario-step against the C loop's 164, i.e. 4.0x
     why = report._why(r, "rollout / vectorised C loop (B 16384, T 2000, n_c 1, float32 both)")
     assert "656 bytes" in why and "4.0x the C loop's bytes" in why and "131 GB/s" in why  # 656 x 2e8
-    # and on a small batch: 512 scenarios per device, 512 x 656 B = 328 KB per sample, 3e8 / 2e8 = 1.5x
-    assert "With 512 scenarios per device (328 KB per sample; `small`) it ran at 3e+08" in why and "1.50x" in why
-    assert "0.75x the C loop's" in why
+    # and on a small batch: 512 scenarios per device, 512 x 656 B = 328 KB per sample, 5e7 / 2e8 = 0.25x;
+    # time per sample on a device: 512 / 2.5e7 = 20.48 us and 8192 / 1e8 = 81.92 us, so (81.92 - 20.48) /
+    # (8192 - 512) = 8.0 ns per scenario and 20.48 - 512 x 8.0 ns = 16.4 us per sample (0.59 us for each of
+    # 28 kernels, 20 % of the large batch's sample); the C loop: 2 threads / 4e8 = 5.0 ns, so 1.6x
+    assert "With 512 scenarios per device (328 KB per sample; `small`) it ran at 5e+07" in why and "0.25x" in why
+    assert "a sample costs 16.4 us on a device whatever its batch (0.59 us a kernel; 20 %" in why
+    assert "and 8.0 ns per scenario, **1.6x** the C loop's 5.0 ns per scenario on one thread" in why
     assert t["rollout / NumPy + piqp loop, per scenario-step"] == (1e4, True)
     assert t["rollout n_c 3 / rollout n_c 1"] == (0.2, False)
     assert t["Monte Carlo with the physics plant (scenario-steps/s)"] == (9e5, False)

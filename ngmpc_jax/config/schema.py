@@ -346,7 +346,7 @@ class TuningConfig:
     method: str = field(default="population", metadata=meta(("gradient", "population", "hybrid"), "", "the tuner: "
                         "gradient (optax from the start and random restarts), population (CMA-ES, each generation one "
                         "batched rollout) or hybrid (population, then gradient from its best candidates); the default "
-                        "won benchmarks/tuners.py (docs/performance.md)"))
+                        "won benchmarks/tuners.py (docs/tuners.md)"))
     population: int = field(default=24, metadata=meta("[4, 4096]", "", "candidates per generation (population and "
                                                       "hybrid)"))
     generations: int = field(default=40, metadata=meta("[1, 100000]", "", "budget of the population search, in "
