@@ -282,11 +282,14 @@ def _polish(facts, G, z_u, l, h, eta_piqp):
 
     Interior-point solvers stop near the optimum (about 1e-8 in ``u`` here, with the
     near-active constraints not exactly at their bounds). The rows within ``1e-6 (1 + |bound|)``
-    of a bound at piqp's point are taken as candidates, the projection onto them alone is
-    computed exactly (:func:`ngmpc_jax.dual_qp.solve`), and kept once it satisfies every other
-    row (then it is the optimum of the whole problem: the candidate set's feasible region
-    contains the whole problem's); rows it violates join the candidates. Without a piqp answer, all
-    rows are candidates. Returns ``(z, done)``.
+    of a bound at piqp's point are taken as candidates. First the projection onto them as
+    equalities (:func:`_projection`, one QR of at most ``N`` rows) is tried: it is the optimum
+    when every multiplier is nonnegative and every row holds (the KKT conditions). Otherwise,
+    the projection onto the candidates as inequalities is computed exactly
+    (:func:`ngmpc_jax.dual_qp.solve`) and kept once it satisfies every other row (then it is the
+    optimum of the whole problem: the candidate set's feasible region contains the whole
+    problem's); rows it violates join the candidates. Without a piqp answer, all rows are
+    candidates. Returns ``(z, done)``.
     """
     Ghat, nu = facts["Ghat"], facts["nu"]
     P = len(nu)
@@ -295,23 +298,84 @@ def _polish(facts, G, z_u, l, h, eta_piqp):
     else:
         g = G @ eta_piqp
         tol = 1e-6 * (1.0 + np.abs(np.where(np.isfinite(h), h, 0.0)) + np.abs(np.where(np.isfinite(l), l, 0.0)))
-        cand = (g >= h - tol) | (g <= l + tol)
-    eps = np.finfo(np.float64).eps
+        up, lo = g >= h - tol, g <= l + tol
+        cand = up | lo
+        z = _projection(Ghat, nu, z_u, l, h, up, lo)
+        if z is not None and not _violated(Ghat, nu, z, z_u, l, h).any():
+            return z, True
     for _ in range(P + 1):
         sub = {"Ghat": Ghat[cand], "nu": nu[cand]}
         z, _, _, done, _ = dual_qp.solve(sub, z_u, l[cand], h[cand], dual_qp.default_iterations(P, len(z_u), False))
-        Gz = Ghat @ z
-        mag = np.abs(Ghat) @ (np.abs(z) + np.abs(z_u))
-        with np.errstate(invalid="ignore"):
-            v_up = nu * Gz - h
-            v_lo = l - nu * Gz
-        tau = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(h), h, 0.0)))
-        tau_l = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(l), l, 0.0)))
-        viol = (nu > 0) & (((v_up > tau) & np.isfinite(h)) | ((v_lo > tau_l) & np.isfinite(l))) & ~cand
+        viol = _violated(Ghat, nu, z, z_u, l, h) & ~cand
         if not viol.any():
             return z, done
         cand = cand | viol
     return z, False
+
+
+def _violated(Ghat, nu, z, z_u, l, h):
+    """The rows ``z`` violates beyond round-off (:mod:`ngmpc_jax.dual_qp`'s tolerance)."""
+    eps = np.finfo(np.float64).eps
+    Gz = Ghat @ z
+    mag = np.abs(Ghat) @ (np.abs(z) + np.abs(z_u))
+    with np.errstate(invalid="ignore"):
+        v_up = nu * Gz - h
+        v_lo = l - nu * Gz
+    tau = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(h), h, 0.0)))
+    tau_l = dual_qp.TOL_FACTOR * eps * (nu * mag + np.abs(np.where(np.isfinite(l), l, 0.0)))
+    return (nu > 0) & (((v_up > tau) & np.isfinite(h)) | ((v_lo > tau_l) & np.isfinite(l)))
+
+
+def _projection(Ghat, nu, z_u, l, h, up, lo):
+    """``argmin |z - z_u|^2`` with the rows ``up`` at their upper bounds and ``lo`` at their
+    lower ones, as equalities: ``z = z_u - A^T lam`` with ``A A^T lam = A z_u - b``, through
+    modified Gram-Schmidt (twice) on the rows of ``A`` (``A^T = Q R``: ``R^T w = A z_u - b``,
+    ``R lam = w``, ``z = z_u - Q w``), in plain floats: at most ``N`` vectors of ``N``, where
+    NumPy's per-call cost would be most of the time. ``None`` where that is not the optimum of the
+    same rows as inequalities (a multiplier below 0), or where the rows do not make a well-posed
+    set: none, more than ``N``, a row near both bounds or without a constraint, or linearly
+    dependent rows."""
+    rows = np.flatnonzero(up | lo).tolist()
+    N = len(z_u)
+    k = len(rows)
+    if not 0 < k <= N:
+        return None
+    zu = [float(x) for x in z_u]
+    eps = float(np.finfo(np.float64).eps)
+    A, b = [], []
+    for i in rows:
+        if up[i] and lo[i] or not nu[i] > 0:
+            return None
+        sg = 1.0 if up[i] else -1.0
+        bi = (h[i] if up[i] else -l[i]) / nu[i]
+        if not math.isfinite(bi):
+            return None
+        A.append([sg * float(x) for x in Ghat[i]])
+        b.append(float(bi))
+    scale = max(1.0, max(abs(x) for row in A for x in row))
+    Q, R = [], [[0.0] * k for _ in range(k)]
+    for i in range(k):
+        v = list(A[i])
+        for _ in range(2):
+            for j in range(i):
+                c = sum(qj * vj for qj, vj in zip(Q[j], v))
+                R[j][i] += c
+                v = [vj - c * qj for vj, qj in zip(v, Q[j])]
+        r = math.sqrt(sum(x * x for x in v))
+        if not r > dual_qp.DEP_FACTOR * eps * scale:
+            return None
+        R[i][i] = r
+        Q.append([x / r for x in v])
+    rhs = [sum(a * z for a, z in zip(A[i], zu)) - b[i] for i in range(k)]
+    w = [0.0] * k
+    for i in range(k):                      # R^T w = rhs (R^T lower triangular)
+        w[i] = (rhs[i] - sum(R[j][i] * w[j] for j in range(i))) / R[i][i]
+    lam = [0.0] * k
+    for i in reversed(range(k)):            # R lam = w
+        lam[i] = (w[i] - sum(R[i][j] * lam[j] for j in range(i + 1, k))) / R[i][i]
+    if any(x < 0 for x in lam):
+        return None
+    return np.array([zu[n] - sum(Q[i][n] * w[i] for i in range(k)) for n in range(N)])
 
 
 def valve_duties(u_pwm: float, u_max: float = PWM_LIMIT) -> tuple[int, int]:

@@ -1,0 +1,107 @@
+"""The real-time controller's polish of piqp's answer (ngmpc_jax.realtime._polish): its fast path,
+the projection onto the rows piqp found active (_projection), against brute-force enumeration."""
+
+import numpy as np
+import pytest
+import qpsolvers
+
+from ngmpc_jax import realtime
+
+from . import reference
+
+
+def _instance(rng, P, N):
+    Ghat = rng.normal(size=(P, N))
+    nu = rng.uniform(0.5, 2.0, P)
+    z_u = rng.normal(scale=3.0, size=N)
+    c = rng.normal(scale=1.0, size=P)
+    w = rng.uniform(1.0, 4.0, P)
+    l, h = c - w, c + w
+    l[rng.uniform(size=P) < 0.2] = -np.inf     # one-sided rows
+    return Ghat, nu, z_u, l, h
+
+
+def _optimum(Ghat, nu, z_u, l, h):
+    """min 1/2 |z - z_u|^2 over l <= nu Ghat z <= h, by enumeration (tests/reference.py)."""
+    G = nu[:, None] * Ghat
+    x, _ = reference.enumerate_qp(np.eye(len(z_u)), -z_u, G, np.where(np.isfinite(l), l, -1e30), h)
+    return x
+
+
+@pytest.mark.parametrize("N", [1, 2, 3])
+def test_projection_onto_the_optimums_active_rows_is_the_optimum(N):
+    rng = np.random.default_rng(2026 + N)
+    checked = 0
+    for _ in range(150):
+        Ghat, nu, z_u, l, h = _instance(rng, 6, N)
+        x = _optimum(Ghat, nu, z_u, l, h)
+        if x is None:
+            continue
+        g = nu * (Ghat @ x)
+        up, lo = np.abs(g - h) < 1e-9 * (1 + np.abs(h)), np.abs(g - l) < 1e-9 * (1 + np.abs(l))
+        if not (up | lo).any():
+            assert realtime._projection(Ghat, nu, z_u, l, h, up, lo) is None   # no row: not its case
+            continue
+        z = realtime._projection(Ghat, nu, z_u, l, h, up, lo)
+        if (up | lo).sum() > N:
+            assert z is None
+            continue
+        assert z is not None
+        np.testing.assert_allclose(z, x, atol=1e-9, rtol=1e-9)
+        checked += 1
+    assert checked >= 20, checked
+
+
+def test_a_row_the_optimum_leaves_inside_is_refused_or_caught():
+    """A row forced to its bound that the optimum leaves inside: the projection says no (a negative
+    multiplier), or its point violates a row or costs more, and _polish, given that row as piqp's
+    candidate, still returns the optimum."""
+    rng = np.random.default_rng(7)
+    refused = tried = 0
+    for _ in range(300):
+        Ghat, nu, z_u, l, h = _instance(rng, 6, 3)
+        x = _optimum(Ghat, nu, z_u, l, h)
+        if x is None:
+            continue
+        g = nu * (Ghat @ x)
+        up = np.abs(g - h) < 1e-9 * (1 + np.abs(h))
+        lo = np.abs(g - l) < 1e-9 * (1 + np.abs(l))
+        inside = np.flatnonzero(~up & ~lo & (g < h - 0.1))
+        if len(inside) == 0 or (up | lo).sum() >= 3:
+            continue
+        tried += 1
+        up2 = up.copy()
+        up2[inside[0]] = True
+        z = realtime._projection(Ghat, nu, z_u, l, h, up2, lo)
+        if z is None:
+            refused += 1
+        else:   # a point on that row's bound: not the optimum, which is strictly inside it
+            assert abs(nu[inside[0]] * Ghat[inside[0]] @ z - h[inside[0]]) < 1e-9 * (1 + abs(h[inside[0]]))
+            assert np.sum((z - z_u) ** 2) > np.sum((x - z_u) ** 2) - 1e-12 or realtime._violated(
+                Ghat, nu, z, z_u, l, h).any()
+        # _polish from a point on that wrong bound (piqp's answer replaced) finds the optimum anyway
+        G = nu[:, None] * Ghat
+        eta = np.linalg.lstsq(G[up2], np.where(up2, h, 0)[up2], rcond=None)[0]
+        zp, done = realtime._polish({"Ghat": Ghat, "nu": nu}, G, z_u, l, h, eta)
+        assert done
+        np.testing.assert_allclose(zp, x, atol=1e-9, rtol=1e-9)
+    assert tried >= 20 and refused >= 5, (tried, refused)
+
+
+def test_polish_of_piqps_answers_is_the_optimum():
+    rng = np.random.default_rng(11)
+    n = 0
+    for _ in range(120):
+        Ghat, nu, z_u, l, h = _instance(rng, 6, 3)
+        x = _optimum(Ghat, nu, z_u, l, h)
+        if x is None:
+            continue
+        G = nu[:, None] * Ghat
+        fh, fl = np.isfinite(h), np.isfinite(l)
+        sol = qpsolvers.solve_qp(np.eye(3), -z_u, np.vstack([G[fh], -G[fl]]), np.r_[h[fh], -l[fl]], solver="piqp",
+                                 **realtime.PIQP_SETTINGS)
+        z, done = realtime._polish({"Ghat": Ghat, "nu": nu}, G, z_u, l, h, sol)
+        assert done
+        np.testing.assert_allclose(z, x, atol=1e-9, rtol=1e-9)
+        n += 1
+    assert n >= 40, n
