@@ -329,7 +329,7 @@ def _violated(Ghat, nu, z, z_u, l, h):
 def _projection(Ghat, nu, z_u, l, h, up, lo):
     """``argmin |z - z_u|^2`` with the rows ``up`` at their upper bounds and ``lo`` at their
     lower ones, as equalities: ``z = z_u - A^T lam`` with ``A A^T lam = A z_u - b``, through
-    modified Gram-Schmidt (twice) on the rows of ``A`` (``A^T = Q R``: ``R^T w = A z_u - b``,
+    modified Gram-Schmidt (twice) on the rows of ``A`` (``A^T = Q R``: ``w = Q^T z_u - R^-T b``,
     ``R lam = w``, ``z = z_u - Q w``), in plain floats: at most ``N`` vectors of ``N``, where
     NumPy's per-call cost would be most of the time. ``None`` where that is not the optimum of the
     same rows as inequalities (a multiplier below 0), or where the rows do not make a well-posed
@@ -366,10 +366,13 @@ def _projection(Ghat, nu, z_u, l, h, up, lo):
             return None
         R[i][i] = r
         Q.append([x / r for x in v])
-    rhs = [sum(a * z for a, z in zip(A[i], zu)) - b[i] for i in range(k)]
-    w = [0.0] * k
-    for i in range(k):                      # R^T w = rhs (R^T lower triangular)
-        w[i] = (rhs[i] - sum(R[j][i] * w[j] for j in range(i))) / R[i][i]
+    # w = R^-T (A z_u - b) = Q^T z_u - R^-T b: formed this way, A z_u - b's round-off is not
+    # multiplied by the rows' condition number (nearly parallel rows at a vertex at 0), as in
+    # dual_qp.solve's final projection z_u - Q (Q^T z_u) + Q R^-T b
+    y = [0.0] * k
+    for i in range(k):                      # R^T y = b (R^T lower triangular)
+        y[i] = (b[i] - sum(R[j][i] * y[j] for j in range(i))) / R[i][i]
+    w = [sum(q * z for q, z in zip(Q[i], zu)) - y[i] for i in range(k)]
     lam = [0.0] * k
     for i in reversed(range(k)):            # R lam = w
         lam[i] = (w[i] - sum(R[i][j] * lam[j] for j in range(i + 1, k))) / R[i][i]

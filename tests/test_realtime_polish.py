@@ -105,3 +105,50 @@ def test_polish_of_piqps_answers_is_the_optimum():
         np.testing.assert_allclose(z, x, atol=1e-9, rtol=1e-9)
         n += 1
     assert n >= 40, n
+
+
+def test_nearly_parallel_rows_at_a_vertex_at_zero():
+    """Two rows at an angle down to 1e-8, both bounds 0 (u(k-1) at a limit), z_u in the vertex's normal
+    cone: the optimum is 0, and the projection gets it to round-off as dual_qp.solve does (forming
+    A z_u - b first multiplied its round-off by the rows' condition number: 3e-10 of |z_u| at 1e-6)."""
+    from ngmpc_jax import dual_qp
+
+    rng = np.random.default_rng(0)
+    for th in (1e-2, 1e-4, 1e-6, 1e-8):
+        for _ in range(50):
+            a = rng.normal(size=2)
+            a /= np.linalg.norm(a)
+            rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+            Ghat, nu = np.array([a, rot @ a]), np.ones(2)
+            l, h = np.full(2, -5.0), np.zeros(2)
+            z_u = Ghat.T @ rng.uniform(1, 10, 2) * 1e3
+            z = realtime._projection(Ghat, nu, z_u, l, h, np.ones(2, bool), np.zeros(2, bool))
+            zd = dual_qp.solve({"Ghat": Ghat, "nu": nu}, z_u, l, h, 20)[0]
+            n = np.linalg.norm(z_u)
+            if z is not None:   # refused only where the rows are numerically dependent
+                # as close to 0 as the active-set solve's answer, or to round-off of z_u
+                assert np.linalg.norm(z) <= max(1e-12 * n, 2 * np.linalg.norm(zd)), (th, np.linalg.norm(z) / n)
+            else:
+                assert th <= 1e-8
+
+
+def test_polish_takes_the_fast_path_on_piqps_answers(monkeypatch):
+    """The point of the projection: on well-posed instances the active-set solve is not called."""
+    from ngmpc_jax import dual_qp
+
+    calls = []
+    solve = dual_qp.solve
+    monkeypatch.setattr(dual_qp, "solve", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    rng = np.random.default_rng(11)
+    n = 0
+    for _ in range(120):
+        Ghat, nu, z_u, l, h = _instance(rng, 6, 3)
+        G = nu[:, None] * Ghat
+        fh, fl = np.isfinite(h), np.isfinite(l)
+        sol = qpsolvers.solve_qp(np.eye(3), -z_u, np.vstack([G[fh], -G[fl]]), np.r_[h[fh], -l[fl]], solver="piqp",
+                                 **realtime.PIQP_SETTINGS)
+        if sol is None:
+            continue
+        realtime._polish({"Ghat": Ghat, "nu": nu}, G, z_u, l, h, sol)
+        n += 1
+    assert n >= 40 and len(calls) <= 0.1 * n, (len(calls), n)
