@@ -152,3 +152,28 @@ def test_polish_takes_the_fast_path_on_piqps_answers(monkeypatch):
         realtime._polish({"Ghat": Ghat, "nu": nu}, G, z_u, l, h, sol)
         n += 1
     assert n >= 40 and len(calls) <= 0.1 * n, (len(calls), n)
+
+
+@pytest.mark.xfail(strict=True, reason="known defect, found 2026-12-25 and not fixed: on three exactly parallel "
+                   "rows with bounds at 0 (a degenerate vertex) dual_qp.solve drops an active slot, a multiplier "
+                   "jumps to 6e17 and it stops with done=True at a point that violates a row by 4.2e7 "
+                   "(the JAX and C searches are the same algorithm, not checked on this instance); the controllers' final clip keeps the command "
+                   "within its limits. Remove this mark when it is fixed.")
+def test_dual_qp_on_exactly_parallel_rows_at_a_degenerate_vertex():
+    """A hostile instance a review's sweep found (N 3, P 10; rows 0, 1 and 6 parallel, 2 and 5 equal).
+    The answer must be feasible to round-off, or say that the search was cut (done False)."""
+    from ngmpc_jax import dual_qp
+
+    Omega = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    Psi = np.array([[1.8503156127202758, 1.3903498581423375, 0.7971577400995535], [-0.08007382582369177, -0.841409141108103, -1.3068571850167459], [-0.630712488029011, -2.2019400510319014, -0.8367579425418514]])
+    G = np.array([[-2.8714526911950475, -8.168198698621689, -1.2097747416863287], [-3.4779598456568865, -9.893482547100772, -1.465302906356158], [0.07325109320959025, 0.02894337836807794, 0.0019617606164729416], [0.0009661466355167232, -0.00014328577690353716, -0.0034206068232709714], [0.0004919296530954227, -7.295634009761036e-05, -0.001741658942943478], [0.07325109320959025, 0.02894337836807794, 0.0019617606164729416], [-6.955919691313773, -19.786965094201545, -2.930605812712316], [0.021274767905400425, 0.010337774763728682, -0.015430961070871536], [-1382.6921105824713, 247.6356898635837, 692.5826217237178], [-0.008439103170959857, -0.007860594353707713, -0.003790659869813498]])
+    xs = np.array([-10495.84989738108, -735.5845432329302, -3855.6334248990543])
+    l = np.array([0.0, -60.855826310957696, -202.27536125990733, -309.2484637124128, -289.17841799660147, 0.0, -101.61959467740263, -np.inf, 0.0, -280.5191016749488])
+    h = np.array([0.0, np.inf, 246.97283573077246, 0.0, np.inf, 143.86415009281052, 0.0, 0.0, 65.84013399959342, 231.15698192951783])
+    facts = dual_qp.prepare(Omega, Psi, G, np.ones(3))
+    z_u = -(facts["Kz"] @ xs)
+    z, _, _, done, _ = dual_qp.solve(facts, z_u, l, h, 20)
+    g = facts["nu"] * (facts["Ghat"] @ z)
+    scale = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(h), h, 0.0)) + np.abs(np.where(np.isfinite(l), l, 0.0)))
+    feasible = bool(np.all(g <= h + scale) and np.all(g >= l - scale))
+    assert feasible or not done, (done, float(np.nanmax(np.r_[g - h, l - g])))
