@@ -80,6 +80,10 @@ SLOW_CASES = {
     # 28 s of the default suite (14:21 on a clean clone, 2026-12-25): reading a schema-1 gain file (files of
     # the current schema are verified in the default suite)
     "tests/test_export.py::test_schema_1_is_read_for_one_constrained_sample",
+    # the benchmarks' new modes (2026-12-25; 25 s and 15 s): test_loop_profile_smoke and
+    # test_montecarlo_benchmark_smoke run the same benchmarks in the default suite
+    "tests/test_benchmarks.py::test_loop_profile_of_the_gradient",
+    "tests/test_benchmarks.py::test_montecarlo_benchmark_pinned_and_warm",
 }
 
 
