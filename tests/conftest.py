@@ -87,6 +87,10 @@ SLOW_CASES = {
 }
 
 
+# Collected first (the slow pass's longest check; see pytest_collection_modifyitems).
+FIRST = {"tests/test_qp.py::test_acceptance_1e5_hostile_instances"}
+
+
 # Slow checks that run alone (``-m "slow and serial"``, one process, after the rest of the slow pass,
 # which runs on two workers): they start several processes of their own, hold a real-time deadline
 # or time a signal, so a second worker beside them would slow or fail them rather than finish sooner.
@@ -117,6 +121,9 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group(item.path.stem))
         if item.nodeid.startswith(SERIAL_PREFIXES) and item.get_closest_marker("slow"):
             item.add_marker(pytest.mark.serial)
+    # The longest slow check first (17 min of the slow pass's 35 on 2026-12-25, run last there): a
+    # worker starts it while the other takes the rest, instead of running it alone at the end.
+    items.sort(key=lambda item: item.nodeid not in FIRST)
     # An entry that names no test (a renamed test or parameter) would quietly move that test back
     # into the default suite: refuse it when the whole of tests/ is collected.
     whole = config.args in ([], ["tests"], ["tests/"]) and not config.getoption("keyword")
