@@ -82,6 +82,12 @@ def run_all(cmds: dict, log) -> dict:
     return out
 
 
+def _c_against(key: str, c: dict, dtype: str) -> str:
+    """What a ratio against the C loop is against: the run, its dtype, whether gcc vectorised it, its threads."""
+    vec = "vectorised" if c.get("vectorised") else "NOT vectorised"
+    return f"`{key}`: the same loop in C, {dtype}, {vec} (gcc's report), {c.get('threads', '?')} threads"
+
+
 def targets(r: dict) -> list[tuple]:
     """``(name, measured, wanted, met, yardstick)`` of every target, from one run's results."""
     roll, c, npl = r["rollout_f32"]["scenario_steps_per_s"], r["c_loop"]["scenario_steps_per_s"], r["numpy_loop"]["steps_per_s"]
@@ -96,11 +102,9 @@ def targets(r: dict) -> list[tuple]:
     mc = mall["scenario_steps_per_s"] / m1["scenario_steps_per_s"]
     out = [
         (f"rollout / vectorised C loop ({size}, n_c 1, float32 both)", roll / c, ">= 0.5", roll / c >= 0.5,
-         "`c_loop` float32: the same loop in C, " + ("vectorised (gcc's report)" if r["c_loop"].get("vectorised")
-                                                      else "NOT vectorised (gcc's report)")
-         + f", {r['c_loop'].get('threads', '?')} threads"),
+         _c_against("c_loop", r["c_loop"], "float32")),
         (f"rollout / vectorised C loop ({size}, n_c 1, float64 both)", roll64 / c64, ">= 0.5", roll64 / c64 >= 0.5,
-         "`c_loop_f64`: the same C loop with the controller in double"),
+         _c_against("c_loop_f64", r["c_loop_f64"], "float64")),
         ("rollout / NumPy + piqp loop, per scenario-step", roll / npl, ">= 10000", roll / npl >= 1e4,
          "`numpy_loop`: one scenario at a time, the QP by qpsolvers + piqp"),
         ("rollout n_c 3 / rollout n_c 1", nc3 / roll, ">= 0.25", nc3 / roll >= 0.25,
